@@ -1,0 +1,98 @@
+"""Closed forms of the contact law: a sphere hitting a fixed wall (SPEC section 3).
+
+Reduced units (m = k_n = 1).  In contact the gap obeys
+
+    delta'' = -delta - 2 alpha_n delta' - f_c,   delta(0) = 0,  delta'(0) = -v_0,
+
+a damped oscillation of u = delta - delta_c about delta_c = -f_c with u(0) = f_c.  The
+contact ends when delta first returns to 0; it never does for v_0 below v_crit.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def _omega(alpha_n: float) -> float:
+    if not 0.0 <= alpha_n < 1.0:
+        raise ValueError("alpha_n must be in [0, 1) (underdamped)")
+    return math.sqrt(1.0 - alpha_n**2)
+
+
+def wall_gap(t, v0: float, fc: float, alpha_n: float):
+    """delta(t) while in contact (valid until the first return to 0)."""
+    w = _omega(alpha_n)
+    b = (alpha_n * fc - v0) / w
+    t = np.asarray(t, dtype=np.float64)
+    return -fc + np.exp(-alpha_n * t) * (fc * np.cos(w * t) + b * np.sin(w * t))
+
+
+def wall_gap_rate(t, v0: float, fc: float, alpha_n: float):
+    w = _omega(alpha_n)
+    b = (alpha_n * fc - v0) / w
+    t = np.asarray(t, dtype=np.float64)
+    e = np.exp(-alpha_n * t)
+    return e * ((b * w - alpha_n * fc) * np.cos(w * t) - (fc * w + alpha_n * b) * np.sin(w * t))
+
+
+def _extremum_times(v0: float, fc: float, alpha_n: float):
+    """Times of the first minimum and the next maximum of delta(t) (t > 0)."""
+    w = _omega(alpha_n)
+    b = (alpha_n * fc - v0) / w
+    # delta' = 0  <=>  (b w - a fc) cos(wt) = (fc w + a b) sin(wt)
+    t_min = math.atan2(b * w - alpha_n * fc, fc * w + alpha_n * b) / w
+    if t_min <= 0:
+        t_min += math.pi / w
+    return t_min, t_min + math.pi / w
+
+
+def wall_impact(v0: float, fc: float, alpha_n: float) -> dict:
+    """Outcome of an impact at speed v0 > 0: contact duration, exit speed, or sticking."""
+    if v0 <= 0:
+        raise ValueError("v0 must be positive (approaching the wall)")
+    w = _omega(alpha_n)
+    t_min, t_max = _extremum_times(v0, fc, alpha_n)
+    if fc == 0:
+        t_exit = math.pi / w
+    else:
+        if wall_gap(t_max, v0, fc, alpha_n) < 0:
+            return {"stuck": True, "exit_time": math.inf, "exit_speed": 0.0,
+                    "max_overlap": -float(wall_gap(t_min, v0, fc, alpha_n))}
+        from scipy.optimize import brentq
+
+        t_exit = brentq(lambda t: float(wall_gap(t, v0, fc, alpha_n)), t_min, t_max,
+                        xtol=1e-14, rtol=1e-14)
+    return {"stuck": False, "exit_time": t_exit,
+            "exit_speed": float(wall_gap_rate(t_exit, v0, fc, alpha_n)),
+            "max_overlap": -float(wall_gap(t_min, v0, fc, alpha_n))}
+
+
+def critical_velocity(fc: float, alpha_n: float) -> float:
+    """Exact sticking threshold: impacts slower than this stay on the wall.
+
+    v_crit = c(alpha_n) * f_c / sqrt(k_n m); see :func:`critical_velocity_prefactor`.
+    """
+    return critical_velocity_prefactor(alpha_n) * fc
+
+
+def critical_velocity_prefactor(alpha_n: float) -> float:
+    """c(alpha_n) in v_crit = c(alpha_n) f_c / sqrt(k_n m) (the estimate 2 alpha_n is wrong).
+
+    At the threshold the first maximum of delta after the deepest overlap just touches 0.
+    With u = delta + f_c the extrema alternate with ratio exp(-alpha pi / omega_d), so the
+    condition is |u_min| = f_c exp(alpha pi / omega_d); solved for v_0 by bisection.
+    """
+    if alpha_n == 0:
+        return 0.0
+    from scipy.optimize import brentq
+
+    def excess(v0: float) -> float:
+        _, t_max = _extremum_times(v0, 1.0, alpha_n)
+        return float(wall_gap(t_max, v0, 1.0, alpha_n))
+
+    hi = 1.0
+    while excess(hi) < 0:
+        hi *= 2.0
+    return brentq(excess, 1e-9, hi, xtol=1e-14, rtol=1e-13)

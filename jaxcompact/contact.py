@@ -1,0 +1,125 @@
+"""The contact law of SPEC section 2, one pure function for every contact.
+
+Particle-particle and particle-wall contacts call the same :func:`contact_law`; what differs
+between them (geometry, the partner's velocity, whether adhesion acts) is decided by the
+caller.  Reduced units: k_n = 1 and the damping mass is the particle mass m = 1.
+
+The terms of the law are switched on and off with static flags (:class:`Physics`), so a
+scene without friction has no tangential springs in its compiled program at all.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+# float64 scenes need x64; every array is created with an explicit dtype, so float32
+# scenes stay float32.
+jax.config.update("jax_enable_x64", True)
+
+
+class Physics(NamedTuple):
+    """Which terms exist in the compiled program (static, hashable)."""
+
+    friction: bool = True  # tangential springs with history; also switches rotation on
+    adhesion: bool = True  # constant pull f_c between touching particles
+    wall_adhesion: bool = True  # the same pull between particles and walls
+    damping: bool = True  # viscous normal damping
+    moving_walls: bool = True  # pressure-driven walls; False: walls never move
+
+    @classmethod
+    def for_scene(cls, scene) -> Physics:
+        fc_on = scene.sigma_c_mpa > 0
+        return cls(
+            friction=scene.friction > 0,
+            adhesion=fc_on,
+            wall_adhesion=fc_on and scene.wall_adhesion,
+            damping=scene.alpha_n > 0,
+            moving_walls=scene.walls == "pressure",
+        )
+
+
+class ContactParams(NamedTuple):
+    """Reduced parameters the law reads (traced, so a sweep compiles once)."""
+
+    fc: jnp.ndarray
+    alpha_n: jnp.ndarray
+    kt: jnp.ndarray
+    mu: jnp.ndarray
+    dt: jnp.ndarray
+
+
+def dot(a, b):
+    return jnp.sum(a * b, axis=-1)
+
+
+def safe_norm(vec):
+    """|vec| with a zero (not NaN) derivative at vec = 0."""
+    sq = dot(vec, vec)
+    positive = sq > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
+
+
+def contact_law(
+    gap,
+    normal,
+    v_rel,
+    history,
+    params: ContactParams,
+    *,
+    friction: bool,
+    adhesion: bool,
+    damping: bool,
+):
+    """Forces of a batch of contacts.
+
+    Args:
+      gap: (...,) normal gap delta_n (< 0 in contact).
+      normal: (..., 3) unit normal from the particle towards its partner.
+      v_rel: (..., 3) velocity of the particle's contact point relative to the partner's.
+      history: (..., 3) tangential spring elongation xi from the previous step (or None
+        when ``friction`` is off).
+      params: reduced contact parameters.
+
+    Returns:
+      f_n (...,): normal force, positive = repulsive (0 out of contact);
+      f_t (..., 3) tangential force on the particle (None without friction);
+      history (..., 3): the new elongation, zero out of contact (None without friction);
+      energy (...,): elastic energy of the normal and tangential springs.
+
+    Caveat: the force on the particle is ``-f_n * normal + f_t``; the partner receives its
+    negative.  Coulomb's limit uses only the elastic repulsion f_e = -k_n delta_n.
+    """
+    touching = gap < 0
+    f_elastic = jnp.where(touching, -gap, 0.0)
+    f_n = f_elastic
+    if damping:
+        gap_rate = -dot(v_rel, normal)
+        f_n = f_n - 2.0 * params.alpha_n * gap_rate
+    if adhesion:
+        f_n = f_n - params.fc
+    f_n = jnp.where(touching, f_n, 0.0)
+    energy = 0.5 * f_elastic**2
+    if not friction:
+        return f_n, None, None, energy
+
+    # Bring the old spring into the new tangent plane, keeping its length (SPEC 2).
+    old_length = safe_norm(history)
+    projected = history - dot(history, normal)[..., None] * normal
+    projected_length = safe_norm(projected)
+    scale = jnp.where(projected_length > 0, old_length / jnp.where(projected_length > 0,
+                                                                   projected_length, 1.0), 0.0)
+    xi = projected * scale[..., None]
+    v_tangent = v_rel - dot(v_rel, normal)[..., None] * normal
+    xi = xi + v_tangent * params.dt
+    f_t = -params.kt * xi
+    f_t_size = safe_norm(f_t)
+    limit = params.mu * f_elastic
+    sliding = f_t_size > limit
+    shrink = jnp.where(sliding, limit / jnp.where(sliding, f_t_size, 1.0), 1.0)
+    xi = jnp.where(touching[..., None], xi * shrink[..., None], 0.0)
+    f_t = -params.kt * xi
+    energy = energy + 0.5 * params.kt * dot(xi, xi)
+    return f_n, f_t, xi, energy

@@ -1,0 +1,51 @@
+"""jax-md neighbour lists in a non-periodic box whose walls move, and history remapping.
+
+The list is jax-md's Dense format built with ``space.free()`` and ``dr_threshold = 0``
+(every ``update`` rebuilds); when to rebuild is our own skin test, so that the tangential
+history can be remapped at exactly the moments the slots change.  Cells are allocated on
+a box larger than the initial one; jax-md's cell indices wrap, so centres outside that box
+are still found (the free-space distance removes the false candidates).
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+#: Headroom of the cell grid around the initial box (walls may move outward at low p).
+BOX_MARGIN = 0.1
+
+
+def make_neighbor_fns(box_lengths, skin: float, capacity_multiplier: float = 1.25):
+    """jax-md (allocate, update) pair for spheres of diameter 1 with the given skin."""
+    from jax_md import partition, space
+
+    displacement, _ = space.free()
+    box = jnp.asarray(np.asarray(box_lengths, dtype=np.float64) * (1.0 + 2.0 * BOX_MARGIN))
+    return partition.neighbor_list(
+        displacement,
+        box,
+        r_cutoff=1.0 + skin,
+        dr_threshold=0.0,
+        capacity_multiplier=capacity_multiplier,
+        format=partition.NeighborListFormat.Dense,
+    )
+
+
+def remap_history(old_idx, new_idx, history):
+    """Move each spring to the slot its partner occupies in the new list.
+
+    ``history[i, s]`` belongs to pair (i, old_idx[i, s]); the result's ``[i, t]`` belongs
+    to (i, new_idx[i, t]) and is zero for a partner that was not in the old list.  Exact
+    (no spring is lost while the pair stays within the list's cutoff).
+    """
+    if history is None:
+        return None
+    n = old_idx.shape[0]
+    match = (new_idx[:, :, None] == old_idx[:, None, :]) & (new_idx[:, :, None] < n)
+    # A partner appears at most once per row, so this sum picks one slot or none.
+    return jnp.einsum("ito,iod->itd", match.astype(history.dtype), history)
+
+
+def empty_history(idx, dtype):
+    return jnp.zeros(idx.shape + (3,), dtype)

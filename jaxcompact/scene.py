@@ -1,0 +1,289 @@
+"""Scene: the physical description of one compaction, its validation, and reduced units.
+
+Everything physical (MPa, metres, kg/m^3) lives here and in the writers; inside the
+simulator lengths are in particle diameters d, masses in particle masses m and forces in
+k_n d, so that float32 stays conditioned across the whole parameter grid.  The one
+conversion between the two worlds is :meth:`Scene.reduced`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from pathlib import Path
+from typing import Any
+
+#: Initial kinetic pressure of the reference study: 1/57 of its lowest pressure (0.01 MPa).
+REFERENCE_KINETIC_PRESSURE_MPA = 0.01 / 57.0
+#: sigma_c / sigma_e above which the equilibrium overlap f_c/k_n exceeds 5 % of d.
+RIGID_LIMIT = 0.05
+
+
+class SceneError(ValueError):
+    """A scene value is invalid; ``key`` names the offending key."""
+
+    def __init__(self, key: str, message: str):
+        super().__init__(f"scene key '{key}': {message}")
+        self.key = key
+
+
+def alpha_from_restitution(restitution: float) -> float:
+    """Damping ratio alpha_n for a nominal restitution coefficient eps_n (SPEC section 2)."""
+    log_e = math.log(restitution)
+    return -log_e / math.sqrt(log_e**2 + math.pi**2)
+
+
+def restitution_from_alpha(alpha_n: float) -> float:
+    """Inverse of :func:`alpha_from_restitution` (restitution of a cohesionless wall impact)."""
+    if alpha_n >= 1.0:
+        return 0.0
+    return math.exp(-math.pi * alpha_n / math.sqrt(1.0 - alpha_n**2))
+
+
+# key: (type, default, description).  The defaults are the reference study's where it has one.
+KEYS: dict[str, tuple[type | tuple[type, ...], Any, str]] = {
+    "n_particles": (int, 500, "number of spheres N (>= 2)"),
+    "sigma_c_mpa": ((int, float), 1.0, "cohesive stress sigma_c = f_c/d^2 [MPa] (>= 0)"),
+    "pressure_mpa": ((int, float), 0.1, "applied wall pressure p [MPa] (> 0)"),
+    "sigma_e_mpa": ((int, float), 1.0e4, "elastic stress sigma_e = k_n/d [MPa] (> 0)"),
+    "friction": ((int, float), 0.4, "Coulomb friction coefficient mu (>= 0)"),
+    "alpha_n": ((int, float), None, "normal damping ratio alpha_n in [0, 1); default from restitution"),
+    "restitution": ((int, float), None, "nominal restitution eps_n in (0, 1]; default sqrt(0.2)"),
+    "kt_over_kn": ((int, float), 1.5, "tangential / normal stiffness k_t/k_n (> 0)"),
+    "wall_mass_ratio": ((int, float), 96.0, "wall mass / particle mass m_w/m (> 0)"),
+    "initial_void_ratio": ((int, float), 1.72, "initial void ratio e_i in [1.2, 20]"),
+    "kinetic_pressure_mpa": (
+        (int, float),
+        REFERENCE_KINETIC_PRESSURE_MPA,
+        "initial kinetic pressure p_k = rho phi_i v_k^2 [MPa] (>= 0)",
+    ),
+    "wall_adhesion": (bool, True, "whether particle-wall contacts carry the adhesion f_c"),
+    "diameter_m": ((int, float), 1.0e-4, "particle diameter d [m] (> 0)"),
+    "density_kg_m3": ((int, float), 2500.0, "particle density rho [kg/m^3] (> 0)"),
+    "walls": (str, "pressure", '"pressure" (walls pushed by p S) or "fixed" (walls never move)'),
+    "initial_state": (str, "", "HDF5 file with positions, velocities, optional spins, attr box_m"),
+    "seed": (int, 0, "random seed of the packing and the velocity directions (>= 0)"),
+    "dt_factor": ((int, float), 0.05, "time step as a fraction of the binary contact time, (0, 0.2]"),
+    "stop_ratio": ((int, float), 2.0e-7, "stop when KE/E_el falls below this (0: run max_steps)"),
+    "max_steps": (int, 1_000_000, "step cap (>= 1)"),
+    "dtype": (str, "float64", '"float64" or "float32"'),
+    "skin": ((int, float), 0.2, "neighbour-list skin in diameters, (0, 2]"),
+    "series_every": (int, 1000, "steps between time-series samples (>= 1)"),
+}
+
+
+def _check_type(key: str, value: Any) -> Any:
+    kind = KEYS[key][0]
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise SceneError(key, f"must be true or false, got {value!r}")
+        return value
+    if isinstance(value, bool) or not isinstance(value, kind):
+        names = {int: "an integer", str: "a string"}.get(kind, "a number")  # type: ignore[arg-type]
+        raise SceneError(key, f"must be {names}, got {value!r}")
+    if kind == (int, float):
+        value = float(value)
+        if not math.isfinite(value):
+            raise SceneError(key, f"must be finite, got {value!r}")
+    return value
+
+
+def _require(key: str, ok: bool, allowed: str, value: Any) -> None:
+    if not ok:
+        raise SceneError(key, f"must be {allowed}, got {value!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Scene:
+    """One compaction in physical units.  Build with :func:`load_scene` or :meth:`from_dict`."""
+
+    n_particles: int
+    sigma_c_mpa: float
+    pressure_mpa: float
+    sigma_e_mpa: float
+    friction: float
+    alpha_n: float
+    kt_over_kn: float
+    wall_mass_ratio: float
+    initial_void_ratio: float
+    kinetic_pressure_mpa: float
+    wall_adhesion: bool
+    diameter_m: float
+    density_kg_m3: float
+    walls: str
+    initial_state: str
+    seed: int
+    dt_factor: float
+    stop_ratio: float
+    max_steps: int
+    dtype: str
+    skin: float
+    series_every: int
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> Scene:
+        """Validate ``values`` (scene keys, physical units) and fill in defaults."""
+        unknown = sorted(set(values) - set(KEYS))
+        if unknown:
+            raise SceneError(unknown[0], f"unknown key; known keys are {', '.join(KEYS)}")
+        checked = {k: _check_type(k, v) for k, v in values.items()}
+        if "alpha_n" in checked and "restitution" in checked:
+            raise SceneError("alpha_n", "give alpha_n or restitution, not both")
+        if "restitution" in checked:
+            eps = checked.pop("restitution")
+            _require("restitution", 0.0 < eps <= 1.0, "in (0, 1]", eps)
+            checked["alpha_n"] = alpha_from_restitution(eps)
+        checked.setdefault("alpha_n", alpha_from_restitution(math.sqrt(0.2)))
+        merged = {k: d for k, (_, d, _) in KEYS.items() if k != "restitution"}
+        merged.update(checked)
+        merged.pop("restitution", None)
+        c = merged
+        _require("n_particles", c["n_particles"] >= 2, ">= 2", c["n_particles"])
+        _require("sigma_c_mpa", c["sigma_c_mpa"] >= 0, ">= 0", c["sigma_c_mpa"])
+        _require("pressure_mpa", c["pressure_mpa"] > 0, "> 0", c["pressure_mpa"])
+        _require("sigma_e_mpa", c["sigma_e_mpa"] > 0, "> 0", c["sigma_e_mpa"])
+        _require("friction", c["friction"] >= 0, ">= 0", c["friction"])
+        _require("alpha_n", 0.0 <= c["alpha_n"] < 1.0, "in [0, 1)", c["alpha_n"])
+        _require("kt_over_kn", c["kt_over_kn"] > 0, "> 0", c["kt_over_kn"])
+        _require("wall_mass_ratio", c["wall_mass_ratio"] > 0, "> 0", c["wall_mass_ratio"])
+        _require(
+            "initial_void_ratio",
+            1.2 <= c["initial_void_ratio"] <= 20.0,
+            "in [1.2, 20] (denser random packings cannot be generated)",
+            c["initial_void_ratio"],
+        )
+        _require("kinetic_pressure_mpa", c["kinetic_pressure_mpa"] >= 0, ">= 0",
+                 c["kinetic_pressure_mpa"])
+        _require("diameter_m", c["diameter_m"] > 0, "> 0", c["diameter_m"])
+        _require("density_kg_m3", c["density_kg_m3"] > 0, "> 0", c["density_kg_m3"])
+        _require("walls", c["walls"] in ("pressure", "fixed"), '"pressure" or "fixed"', c["walls"])
+        if c["initial_state"]:
+            _require("initial_state", Path(c["initial_state"]).is_file(), "an existing HDF5 file",
+                     c["initial_state"])
+        _require("seed", c["seed"] >= 0, ">= 0", c["seed"])
+        _require("dt_factor", 0.0 < c["dt_factor"] <= 0.2, "in (0, 0.2]", c["dt_factor"])
+        _require("stop_ratio", 0.0 <= c["stop_ratio"] < 1.0, "in [0, 1)", c["stop_ratio"])
+        _require("max_steps", c["max_steps"] >= 1, ">= 1", c["max_steps"])
+        _require("dtype", c["dtype"] in ("float32", "float64"), '"float32" or "float64"', c["dtype"])
+        _require("skin", 0.0 < c["skin"] <= 2.0, "in (0, 2]", c["skin"])
+        _require("series_every", c["series_every"] >= 1, ">= 1", c["series_every"])
+        return cls(**c)
+
+    def replace(self, **changes: Any) -> Scene:
+        values = self.to_dict()
+        values.update(changes)
+        return Scene.from_dict(values)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    # --- dimensionless groups (SPEC section 3) -------------------------------------------
+    @property
+    def eta(self) -> float:
+        """Cohesion number sigma_c / p."""
+        return self.sigma_c_mpa / self.pressure_mpa
+
+    @property
+    def eta_star(self) -> float:
+        """Modified cohesion number sigma_c / sqrt(p sigma_e)."""
+        return self.sigma_c_mpa / math.sqrt(self.pressure_mpa * self.sigma_e_mpa)
+
+    @property
+    def p_crit_mpa(self) -> float:
+        return self.sigma_c_mpa**2 / self.sigma_e_mpa
+
+    @property
+    def overlap_ratio(self) -> float:
+        """Equilibrium overlap f_c/k_n in diameters (= sigma_c / sigma_e)."""
+        return self.sigma_c_mpa / self.sigma_e_mpa
+
+    def warnings(self) -> list[str]:
+        out = []
+        if self.overlap_ratio > RIGID_LIMIT:
+            out.append(
+                f"sigma_c/sigma_e = {self.overlap_ratio:.3g} > {RIGID_LIMIT}: the equilibrium "
+                f"overlap f_c/k_n is {100 * self.overlap_ratio:.3g}% of d, outside the "
+                "rigid-particle model's range of validity"
+            )
+        if self.dtype == "float32" and self.pressure_mpa / self.sigma_e_mpa < 1e-3:
+            out.append(
+                "float32 with p/sigma_e < 1e-3: contact overlaps approach the float32 "
+                "resolution of positions and the energy stop test may never be met; "
+                "use dtype = \"float64\""
+            )
+        return out
+
+    # --- units -----------------------------------------------------------------------------
+    @property
+    def mass_kg(self) -> float:
+        return self.density_kg_m3 * math.pi * self.diameter_m**3 / 6.0
+
+    @property
+    def kn_n_per_m(self) -> float:
+        return self.sigma_e_mpa * 1e6 * self.diameter_m
+
+    @property
+    def time_unit_s(self) -> float:
+        """sqrt(m/k_n): the reduced time unit."""
+        return math.sqrt(self.mass_kg / self.kn_n_per_m)
+
+    @property
+    def velocity_unit_m_s(self) -> float:
+        return self.diameter_m / self.time_unit_s
+
+    @property
+    def force_unit_n(self) -> float:
+        return self.kn_n_per_m * self.diameter_m
+
+    def reduced(self) -> dict[str, float]:
+        """Scalar parameters in reduced units (d = 1, m = 1, k_n = 1)."""
+        phi_i = 1.0 / (1.0 + self.initial_void_ratio)
+        rho_reduced = 6.0 / math.pi
+        p_k = self.kinetic_pressure_mpa / self.sigma_e_mpa
+        return {
+            "fc": self.sigma_c_mpa / self.sigma_e_mpa,
+            "pressure": self.pressure_mpa / self.sigma_e_mpa,
+            "alpha_n": self.alpha_n,
+            "kt": self.kt_over_kn,
+            "mu": self.friction,
+            "wall_mass": self.wall_mass_ratio,
+            "dt": self.dt_factor * contact_time(),
+            "speed": math.sqrt(p_k / (rho_reduced * phi_i)),
+        }
+
+
+def contact_time() -> float:
+    """Undamped binary contact time pi sqrt(m_eff/k_n) of two particles, reduced units.
+
+    The undamped value (m_eff = m/2) bounds the stiffest oscillation the integrator sees;
+    damping only lengthens the contact, so the time step stays stable for any alpha_n.
+    """
+    return math.pi / math.sqrt(2.0)
+
+
+def parse_value(text: str) -> Any:
+    """A ``--set key=value`` value: a TOML literal (1e4, true, "x"), else a bare string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def load_scene(path: str | Path | None, overrides: dict[str, Any] | None = None) -> Scene:
+    """Read a scene TOML file (keys at top level or under ``[scene]``) and validate it."""
+    values: dict[str, Any] = {}
+    if path is not None:
+        try:
+            with open(path, "rb") as fh:
+                data = tomllib.load(fh)
+        except FileNotFoundError:
+            raise SceneError("path", f"scene file {path} does not exist") from None
+        except tomllib.TOMLDecodeError as err:
+            raise SceneError("path", f"{path} is not valid TOML: {err}") from None
+        values = dict(data.get("scene", data))
+        if "scene" in data and len(data) > 1:
+            extra = sorted(set(data) - {"scene"})
+            raise SceneError(extra[0], "unknown table in a scene file (only [scene] is allowed)")
+    values.update(overrides or {})
+    return Scene.from_dict(values)

@@ -1,0 +1,361 @@
+"""One compaction from a Scene: initial state, the host loop over compiled chunks, results.
+
+The host loop is the only Python that runs during a simulation: it calls the compiled
+chunk, samples the time series, reallocates the neighbour list when a rebuild overflowed,
+shows progress and applies the stop test's verdict.  Everything per step is compiled.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import time
+from typing import Any, Callable
+
+import numpy as np
+
+from . import measure
+from .scene import Scene, SceneError
+
+
+@dataclasses.dataclass
+class Result:
+    """Outcome of one compaction, in physical units (SI for arrays, MPa for stresses)."""
+
+    scene: Scene
+    scalars: dict[str, Any]
+    series: dict[str, np.ndarray]
+    profile: dict[str, np.ndarray]
+    final: dict[str, np.ndarray]
+
+
+def _jax():
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    return jax
+
+
+def read_initial_state(scene: Scene) -> dict[str, np.ndarray]:
+    """Positions etc. of ``scene.initial_state`` converted to reduced units (validated)."""
+    import h5py
+
+    path = scene.initial_state
+    try:
+        with h5py.File(path, "r") as fh:
+            if "positions" not in fh or "velocities" not in fh or "box_m" not in fh.attrs:
+                raise SceneError("initial_state", f"{path} needs datasets 'positions', "
+                                 "'velocities' and the attribute 'box_m'")
+            positions = np.asarray(fh["positions"], np.float64)
+            velocities = np.asarray(fh["velocities"], np.float64)
+            spins = np.asarray(fh["spins"], np.float64) if "spins" in fh else None
+            box = np.asarray(fh.attrs["box_m"], np.float64)
+    except OSError as err:
+        raise SceneError("initial_state", f"{path} is not a readable HDF5 file: {err}") from None
+    n = scene.n_particles
+    for name, arr in (("positions", positions), ("velocities", velocities), ("spins", spins)):
+        if arr is not None and arr.shape != (n, 3):
+            raise SceneError("initial_state", f"'{name}' has shape {arr.shape}, expected "
+                             f"({n}, 3) for n_particles = {n}")
+        if arr is not None and not np.all(np.isfinite(arr)):
+            raise SceneError("initial_state", f"'{name}' holds non-finite values")
+    if box.shape != (3,) or np.any(box <= 0):
+        raise SceneError("initial_state", f"box_m must be three positive lengths, got {box}")
+    d = scene.diameter_m
+    if np.any(positions < 0) or np.any(positions > box):
+        raise SceneError("initial_state", "positions must lie inside the box [0, box_m]")
+    return {
+        "positions": positions / d,
+        "velocities": velocities / scene.velocity_unit_m_s,
+        "spins": (np.zeros_like(positions) if spins is None else spins * scene.time_unit_s),
+        "box": box / d,
+    }
+
+
+def initial_configuration(scene: Scene) -> dict[str, np.ndarray]:
+    """Reduced positions, velocities, spins and box lengths for the scene."""
+    from . import packing
+
+    if scene.initial_state:
+        return read_initial_state(scene)
+    box = packing.box_for(scene.n_particles, scene.initial_void_ratio)
+    positions = packing.random_packing(scene.n_particles, box, seed=scene.seed)
+    rng = np.random.default_rng([scene.seed, 1])
+    speed = scene.reduced()["speed"]
+    velocities = speed * packing.random_directions(scene.n_particles, rng)
+    return {"positions": positions, "velocities": velocities,
+            "spins": np.zeros_like(positions), "box": box}
+
+
+class Progress:
+    """A one-line live progress display on stderr (rewritten in place on a terminal)."""
+
+    def __init__(self, stream=None, interval: float = 0.5):
+        self.stream = stream or sys.stderr
+        self.interval = interval if self.stream.isatty() else 10.0
+        self.last = 0.0
+        self.started = time.perf_counter()
+
+    def __call__(self, info: dict[str, Any], final: bool = False) -> None:
+        now = time.perf_counter()
+        if not final and now - self.last < self.interval:
+            return
+        self.last = now
+        ratio = info["kinetic"] / info["elastic"] if info["elastic"] > 0 else math.inf
+        line = (f"step {info['step']:>9d}  t = {info['sim_time']:.4g} s  "
+                f"e = {info['void_ratio']:.5f}  Z = {info['Z']:.3f}  KE/E_el = {ratio:.3g}  "
+                f"[{now - self.started:.0f} s]")
+        end = "\n" if final or not self.stream.isatty() else ""
+        self.stream.write(("\r" if self.stream.isatty() else "") + line + end)
+        self.stream.flush()
+
+
+class Compaction:
+    """Compiled pieces for one scene shape; ``run`` integrates it to the stop test."""
+
+    def __init__(self, scene: Scene, configuration: dict[str, np.ndarray] | None = None,
+                 capacity_multiplier: float = 1.25):
+        """``configuration`` (reduced units: positions, velocities, spins, box) replaces the
+        scene's packing or initial_state; ``capacity_multiplier`` sizes the neighbour list."""
+        jax = _jax()
+        import jax.numpy as jnp
+
+        from .contact import Physics
+        from .integrate import compute_forces, kinetic_energy, make_advance
+        from .neighbors import empty_history, make_neighbor_fns
+        from .state import Params, State
+
+        self.jax, self.jnp = jax, jnp
+        self.scene = scene
+        self.dtype = jnp.float64 if scene.dtype == "float64" else jnp.float32
+        self.physics = Physics.for_scene(scene)
+        self.params = Params.from_scene(scene, self.dtype)
+        config = configuration if configuration is not None else initial_configuration(scene)
+        n = scene.n_particles
+        for key in ("positions", "velocities", "spins"):
+            if np.shape(config[key]) != (n, 3):
+                raise ValueError(f"configuration '{key}' must have shape ({n}, 3)")
+        self.box0 = np.asarray(config["box"], np.float64)
+        self.neighbor_fns = make_neighbor_fns(self.box0, scene.skin, capacity_multiplier)
+        self.advance = make_advance(self.physics, scene.skin)
+        self._kinetic = jax.jit(lambda s, p: kinetic_energy(s, p, self.physics))
+        self._forces = jax.jit(lambda s, idx, p: compute_forces(s, idx, p, self.physics))
+        self._empty_history = empty_history
+        dt = self.dtype
+        positions = jnp.asarray(config["positions"], dt)
+        self.neighbors = self._allocate(positions)
+        zeros = jnp.zeros_like(positions)
+        friction = self.physics.friction
+        walls = jnp.asarray(np.concatenate([np.zeros(3), self.box0]), dt)
+        state = State(
+            positions=positions,
+            velocities=jnp.asarray(config["velocities"], dt),
+            spins=jnp.asarray(config["spins"], dt) if friction else zeros,
+            forces=zeros, torques=zeros,
+            history=empty_history(self.neighbors.idx, dt) if friction else None,
+            wall_history=jnp.zeros((positions.shape[0], 6, 3), dt) if friction else None,
+            walls=walls, wall_velocities=jnp.zeros(6, dt), wall_forces=jnp.zeros(6, dt),
+            reference_positions=positions, step=jnp.asarray(0, jnp.int64),
+            kinetic=jnp.asarray(0.0, dt), elastic=jnp.asarray(0.0, dt),
+        )
+        state = self._forces(state, self.neighbors.idx, self.params)
+        self.state = state._replace(kinetic=self._kinetic(state, self.params))
+        self.reallocations = 0
+        self.rebuilds = 0
+
+    def _allocate(self, positions):
+        nbrs = self.neighbor_fns.allocate(positions)
+        if nbrs.did_buffer_overflow:
+            raise RuntimeError("neighbour list allocation overflowed")
+        return nbrs
+
+    def reallocate(self) -> None:
+        """A fresh, larger list at the current positions; springs follow their partners."""
+        from .neighbors import remap_history
+
+        old = self.neighbors
+        self.neighbors = self._allocate(self.state.positions)
+        history = remap_history(old.idx, self.neighbors.idx, self.state.history)
+        self.state = self.state._replace(history=history,
+                                         reference_positions=self.state.positions)
+        self.reallocations += 1
+
+    def advance_steps(self, n_steps: int) -> None:
+        """Advance by up to n_steps (less when the stop test is met or the state blows up)."""
+        target = int(self.state.step) + n_steps
+        while True:
+            remaining = target - int(self.state.step)
+            if remaining <= 0:
+                return
+            state, nbrs, info = self.advance(self.state, self.neighbors, self.params,
+                                             self.jnp.asarray(remaining, self.jnp.int64))
+            self.state, self.neighbors = state, nbrs
+            self.rebuilds += int(info.rebuilds)
+            if bool(info.overflow):
+                self.reallocate()
+                continue
+            return
+
+    # --- diagnostics -----------------------------------------------------------------------
+    def pair_contacts(self) -> dict[str, np.ndarray]:
+        """Particle-particle contacts, each once (i < j), reduced units."""
+        from .forces import pair_geometry
+
+        state = self.state
+        idx = self.neighbors.idx
+        gap, normal, partner, valid = pair_geometry(state.positions, idx)
+        gap = np.asarray(gap)
+        idx_np = np.asarray(idx)
+        n = idx_np.shape[0]
+        rows = np.repeat(np.arange(n)[:, None], idx_np.shape[1], axis=1)
+        touching = (gap < 0) & np.asarray(valid) & (rows < idx_np)
+        i, j = rows[touching], idx_np[touching]
+        normal = np.asarray(normal)[touching]
+        v = np.asarray(state.velocities)
+        w = np.asarray(state.spins)
+        v_rel = v[i] - v[j] + 0.5 * np.cross(w[i] + w[j], normal)
+        p = {k: float(val) for k, val in self.params._asdict().items()}
+        f_elastic = -gap[touching]
+        f_n = f_elastic.copy()
+        if self.physics.damping:
+            f_n += 2.0 * p["alpha_n"] * np.sum(v_rel * normal, axis=-1)
+        if self.physics.adhesion:
+            f_n -= p["fc"]
+        if self.physics.friction:
+            f_t = p["kt"] * np.linalg.norm(np.asarray(state.history)[touching], axis=-1)
+        else:
+            f_t = np.zeros_like(f_n)
+        return {"i": i, "j": j, "f_n": f_n, "f_t": f_t, "gap": gap[touching]}
+
+    def wall_contact_count(self) -> int:
+        from .walls import wall_gaps
+
+        return int(np.sum(np.asarray(wall_gaps(self.state.positions, self.state.walls)) < 0))
+
+    def snapshot(self) -> dict[str, Any]:
+        state = self.state
+        walls = np.asarray(state.walls, np.float64)
+        lengths = walls[3:] - walls[:3]
+        n = self.scene.n_particles
+        contacts = self.pair_contacts()
+        return {
+            "step": int(state.step),
+            "sim_time": int(state.step) * float(self.params.dt) * self.scene.time_unit_s,
+            "void_ratio": measure.void_ratio(lengths, n),
+            "Z": 2.0 * len(contacts["i"]) / n,
+            "kinetic": float(state.kinetic),
+            "elastic": float(state.elastic),
+            "walls": walls,
+        }
+
+    def converged(self) -> bool:
+        s = self.state
+        ratio = float(self.params.stop_ratio)
+        return bool(float(s.elastic) > 0 and float(s.kinetic) < ratio * float(s.elastic))
+
+    def blown_up(self) -> bool:
+        s = self.state
+        return not (math.isfinite(float(s.kinetic)) and math.isfinite(float(s.elastic)))
+
+    # --- the run ---------------------------------------------------------------------------
+    def run(self, progress: Callable[..., None] | None = None) -> Result:
+        scene = self.scene
+        samples = [self.snapshot()]
+        failure = ""
+        started = time.perf_counter()
+        while True:
+            step = int(self.state.step)
+            if self.converged() or step >= scene.max_steps:
+                break
+            self.advance_steps(min(scene.series_every, scene.max_steps - step))
+            if self.blown_up():
+                failure = f"non-finite energy at step {int(self.state.step)}"
+                break
+            samples.append(self.snapshot())
+            if progress is not None:
+                progress(samples[-1])
+            if not np.all(np.asarray(samples[-1]["walls"][3:] > samples[-1]["walls"][:3])):
+                failure = f"walls crossed at step {int(self.state.step)}"
+                break
+        wall_time = time.perf_counter() - started
+        if progress is not None:
+            progress(samples[-1], final=True)
+        return self._result(samples, failure, wall_time)
+
+    def _result(self, samples, failure: str, wall_time: float) -> Result:
+        scene = self.scene
+        d = scene.diameter_m
+        n = scene.n_particles
+        state = self.state
+        walls = np.asarray(state.walls, np.float64)
+        lengths = walls[3:] - walls[:3]
+        contacts = self.pair_contacts()
+        fc = float(self.params.fc)
+        coordination = measure.coordination(contacts["f_n"], n)
+        if fc > 0 and len(contacts["f_n"]):
+            beta_plus, beta_minus = measure.force_tail_exponents(contacts["f_n"] / fc)
+        else:
+            beta_plus = beta_minus = float("nan")
+        radii = measure.default_profile_radii()
+        profile = measure.void_ratio_profile(np.asarray(state.positions, np.float64),
+                                             walls[:3], walls[3:], radii)
+        wall_contact = np.asarray(state.wall_forces, np.float64)
+        applied = np.asarray(self._pressure_forces(), np.float64)
+        force_unit = scene.force_unit_n
+        scalars = {
+            "void_ratio": measure.void_ratio(lengths, n),
+            "packing_fraction": measure.packing_fraction(lengths, n),
+            "Z": coordination["Z"],
+            "Z_plus": coordination["Z_plus"],
+            "Z_minus": coordination["Z_minus"],
+            "beta_plus": beta_plus,
+            "beta_minus": beta_minus,
+            "n_wall_contacts": self.wall_contact_count(),
+            "steps": int(state.step),
+            "sim_time": int(state.step) * float(self.params.dt) * scene.time_unit_s,
+            "converged": (not failure) and self.converged(),
+            "status": "failed" if failure else "done",
+            "failure": failure,
+            "kinetic_energy_j": float(state.kinetic) * force_unit * d,
+            "elastic_energy_j": float(state.elastic) * force_unit * d,
+            "wall_time_s": wall_time,
+            "neighbor_rebuilds": self.rebuilds,
+            "neighbor_reallocations": self.reallocations,
+            "neighbor_capacity": int(self.neighbors.idx.shape[1]),
+        }
+        series = {
+            "step": np.array([s["step"] for s in samples], np.int64),
+            "time": np.array([s["sim_time"] for s in samples]),
+            "void_ratio": np.array([s["void_ratio"] for s in samples]),
+            "Z": np.array([s["Z"] for s in samples]),
+            "kinetic_energy": np.array([s["kinetic"] for s in samples]) * force_unit * d,
+            "elastic_energy": np.array([s["elastic"] for s in samples]) * force_unit * d,
+            "walls": np.array([s["walls"] for s in samples]) * d,
+        }
+        contact_table = np.column_stack([
+            contacts["i"].astype(np.float64), contacts["j"].astype(np.float64),
+            contacts["f_n"] * force_unit, contacts["f_t"] * force_unit,
+        ]) if len(contacts["i"]) else np.zeros((0, 4))
+        final = {
+            "positions": (np.asarray(state.positions, np.float64) - walls[:3]) * d,
+            "velocities": np.asarray(state.velocities, np.float64) * scene.velocity_unit_m_s,
+            "spins": np.asarray(state.spins, np.float64) / scene.time_unit_s,
+            "contacts": contact_table,
+            "box_m": lengths * d,
+            "wall_contact_forces_n": (wall_contact - applied) * force_unit,
+            "wall_applied_forces_n": applied * force_unit,
+        }
+        return Result(scene, scalars, series, {"r_over_L": radii, "void_ratio": profile}, final)
+
+    def _pressure_forces(self):
+        from .walls import pressure_forces
+
+        if not self.physics.moving_walls:
+            return np.zeros(6)
+        return pressure_forces(self.state.walls, self.params.pressure)
+
+
+def run_scene(scene: Scene, progress: Callable[..., None] | None = None) -> Result:
+    """Run one compaction to its stop test (or ``max_steps``)."""
+    return Compaction(scene).run(progress)

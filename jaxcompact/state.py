@@ -1,0 +1,55 @@
+"""The State pytree: everything that evolves during a compaction, in reduced units."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+
+class State(NamedTuple):
+    """Dynamic state of one system.
+
+    positions, velocities, spins, forces, torques: (N, 3).
+    history: (N, M, 3) tangential spring of the contact in each neighbour slot (slot s of
+      row i holds the spring of pair (i, neighbours.idx[i, s])), or None without friction.
+    wall_history: (N, 6, 3) springs of particle-wall contacts, or None without friction.
+    walls, wall_velocities, wall_forces: (6,) (see :mod:`jaxcompact.walls`).
+    reference_positions: (N, 3) positions at the last neighbour-list build.
+    step: int scalar.  kinetic, elastic: energies after the last step.
+    """
+
+    positions: jnp.ndarray
+    velocities: jnp.ndarray
+    spins: jnp.ndarray
+    forces: jnp.ndarray
+    torques: jnp.ndarray
+    history: jnp.ndarray | None
+    wall_history: jnp.ndarray | None
+    walls: jnp.ndarray
+    wall_velocities: jnp.ndarray
+    wall_forces: jnp.ndarray
+    reference_positions: jnp.ndarray
+    step: jnp.ndarray
+    kinetic: jnp.ndarray
+    elastic: jnp.ndarray
+
+
+class Params(NamedTuple):
+    """Reduced parameters that vary across a sweep: traced arrays, never Python constants."""
+
+    fc: jnp.ndarray
+    pressure: jnp.ndarray
+    alpha_n: jnp.ndarray
+    kt: jnp.ndarray
+    mu: jnp.ndarray
+    wall_mass: jnp.ndarray
+    dt: jnp.ndarray
+    stop_ratio: jnp.ndarray
+
+    @classmethod
+    def from_scene(cls, scene, dtype) -> Params:
+        red = scene.reduced()
+        values = {k: red[k] for k in cls._fields if k in red}
+        values["stop_ratio"] = scene.stop_ratio
+        return cls(**{k: jnp.asarray(v, dtype) for k, v in values.items()})
