@@ -93,6 +93,7 @@ def next_drift_exceeds(state: State, params: Params, half_skin):
 class ChunkInfo(NamedTuple):
     overflow: jnp.ndarray  # the list built at the end overflowed (state still valid)
     rebuilds: jnp.ndarray
+    too_fast: jnp.ndarray  # one step would move a particle more than skin/2 from a fresh list
 
 
 def make_advance(physics: Physics, skin: float):
@@ -114,12 +115,15 @@ def make_advance(physics: Physics, skin: float):
             return running(s) & ~next_drift_exceeds(s, params, half_skin)
 
         def outer_cond(carry):
-            s, _, overflow, _ = carry
-            return running(s) & ~overflow
+            s, _, overflow, _, idle = carry
+            return running(s) & ~overflow & (idle < 2)
 
         def outer_body(carry):
-            s, nbrs, _, rebuilds = carry
+            s, nbrs, _, rebuilds, idle = carry
+            before = s.step
             s = lax.while_loop(inner_cond, lambda t: step(t, nbrs.idx, params, physics), s)
+            # No step right after a rebuild means a single drift exceeds skin/2.
+            idle = jnp.where(s.step == before, idle + 1, 0)
             fresh = nbrs.update(s.positions)
             overflow = fresh.did_buffer_overflow.astype(bool)
             history = remap_history(nbrs.idx, fresh.idx, s.history)
@@ -128,10 +132,11 @@ def make_advance(physics: Physics, skin: float):
                                           (fresh, history, s.positions))
             nbrs, history, reference = kept
             s = s._replace(history=history, reference_positions=reference)
-            return s, nbrs, overflow, rebuilds + 1
+            return s, nbrs, overflow, rebuilds + 1, idle
 
-        init = (state, neighbors, jnp.asarray(False), jnp.asarray(0, jnp.int32))
-        state, neighbors, overflow, rebuilds = lax.while_loop(outer_cond, outer_body, init)
-        return state, neighbors, ChunkInfo(overflow, rebuilds)
+        init = (state, neighbors, jnp.asarray(False), jnp.asarray(0, jnp.int32),
+                jnp.asarray(0, jnp.int32))
+        state, neighbors, overflow, rebuilds, idle = lax.while_loop(outer_cond, outer_body, init)
+        return state, neighbors, ChunkInfo(overflow, rebuilds, idle >= 2)
 
     return jax.jit(advance)

@@ -19,6 +19,14 @@ from . import measure
 from .scene import Scene, SceneError
 
 
+#: Minimum growth factor of the neighbour capacity on reallocation.
+GROWTH = 1.25
+
+
+class TooFast(RuntimeError):
+    """A particle outran the neighbour-list skin within one step."""
+
+
 @dataclasses.dataclass
 class Result:
     """Outcome of one compaction, in physical units (SI for arrays, MPa for stresses)."""
@@ -164,8 +172,11 @@ class Compaction:
         self.reallocations = 0
         self.rebuilds = 0
 
-    def _allocate(self, positions):
+    def _allocate(self, positions, at_least: int = 0):
         nbrs = self.neighbor_fns.allocate(positions)
+        if nbrs.idx.shape[1] < at_least:
+            nbrs = self.neighbor_fns.allocate(positions,
+                                              extra_capacity=at_least - nbrs.idx.shape[1])
         if nbrs.did_buffer_overflow:
             raise RuntimeError("neighbour list allocation overflowed")
         return nbrs
@@ -175,7 +186,9 @@ class Compaction:
         from .neighbors import remap_history
 
         old = self.neighbors
-        self.neighbors = self._allocate(self.state.positions)
+        # Grow by at least a quarter: every new capacity is a recompilation.
+        grown = max(math.ceil(GROWTH * old.idx.shape[1]), old.idx.shape[1] + 4)
+        self.neighbors = self._allocate(self.state.positions, at_least=grown)
         history = remap_history(old.idx, self.neighbors.idx, self.state.history)
         self.state = self.state._replace(history=history,
                                          reference_positions=self.state.positions)
@@ -192,6 +205,10 @@ class Compaction:
                                              self.jnp.asarray(remaining, self.jnp.int64))
             self.state, self.neighbors = state, nbrs
             self.rebuilds += int(info.rebuilds)
+            if bool(info.too_fast):
+                raise TooFast(
+                    f"at step {int(self.state.step)} a particle moves more than skin/2 = "
+                    f"{self.scene.skin / 2:g} d in one step: raise 'skin' or lower 'dt_factor'")
             if bool(info.overflow):
                 self.reallocate()
                 continue
@@ -268,7 +285,11 @@ class Compaction:
             step = int(self.state.step)
             if self.converged() or step >= scene.max_steps:
                 break
-            self.advance_steps(min(scene.series_every, scene.max_steps - step))
+            try:
+                self.advance_steps(min(scene.series_every, scene.max_steps - step))
+            except TooFast as err:
+                failure = str(err)
+                break
             if self.blown_up():
                 failure = f"non-finite energy at step {int(self.state.step)}"
                 break

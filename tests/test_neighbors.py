@@ -1,0 +1,92 @@
+"""Neighbour list, rebuilds and history remapping against an all-pairs reference."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxcompact.integrate import compute_forces, step
+from jaxcompact.neighbors import remap_history
+
+from .conftest import make_compaction, reduced_fc
+from .test_energy import lattice_gas
+
+KEYS = dict(friction=0.4, walls="pressure", pressure_mpa=1e-3 * 1e4, wall_mass_ratio=5.0,
+            **reduced_fc(0.005))
+
+
+def squeezed_gas(skin, capacity_multiplier=1.25):
+    positions, velocities, box = lattice_gas(seed=2, spacing=1.15, speed=0.04)
+    return make_compaction(positions, velocities, box, skin=skin,
+                           capacity_multiplier=capacity_multiplier, **KEYS)
+
+
+def all_pairs_reference(sim, steps):
+    """The same system integrated with every pair in every row and no rebuild at all."""
+    n = sim.scene.n_particles
+    idx = jnp.asarray(np.array([[j for j in range(n) if j != i] for i in range(n)]))
+    state = sim.state._replace(history=jnp.zeros((n, n - 1, 3)))
+    state = compute_forces(state, idx, sim.params, sim.physics)
+
+    @jax.jit
+    def run(s):
+        return jax.lax.fori_loop(0, steps, lambda _, t: step(t, idx, sim.params, sim.physics), s)
+
+    return run(state)
+
+
+def test_rebuilding_list_matches_all_pairs_reference():
+    sim = squeezed_gas(skin=0.1)
+    steps = 3000
+    reference = all_pairs_reference(sim, steps)
+    sim.advance_steps(steps)
+    assert sim.rebuilds > 50  # the small skin forces a rebuild every few dozen steps
+    assert len(sim.pair_contacts()["i"]) > 20
+    assert np.allclose(sim.state.positions, reference.positions, rtol=0, atol=1e-10)
+    assert np.allclose(sim.state.spins, reference.spins, rtol=0, atol=1e-9)
+    assert np.allclose(sim.state.walls, reference.walls, rtol=0, atol=1e-10)
+    # the springs themselves: each list slot holds the spring of the same pair as the reference
+    idx = np.asarray(sim.neighbors.idx)
+    hist = np.asarray(sim.state.history)
+    ref_hist = np.asarray(reference.history)
+    n = idx.shape[0]
+    for i in range(n):
+        for s, j in enumerate(idx[i]):
+            if j < n:
+                ref_slot = j if j < i else j - 1
+                assert np.allclose(hist[i, s], ref_hist[i, ref_slot], atol=1e-10)
+
+
+def test_overflow_is_recovered_without_changing_the_result():
+    tight = squeezed_gas(skin=0.3, capacity_multiplier=1.0)
+    ample = squeezed_gas(skin=0.3, capacity_multiplier=3.0)
+    for sim in (tight, ample):
+        sim.advance_steps(4000)
+    assert tight.reallocations >= 1 and ample.reallocations == 0
+    assert tight.neighbors.idx.shape[1] < ample.neighbors.idx.shape[1]
+    assert np.allclose(tight.state.positions, ample.state.positions, rtol=0, atol=1e-11)
+    assert np.allclose(tight.state.velocities, ample.state.velocities, rtol=0, atol=1e-11)
+
+
+def test_remap_moves_springs_with_their_partners():
+    old_idx = jnp.array([[1, 2, 4], [0, 4, 4], [0, 4, 4], [4, 4, 4]])
+    hist = jnp.arange(4 * 3 * 3, dtype=jnp.float64).reshape(4, 3, 3) + 1.0
+    hist = jnp.where((old_idx < 4)[..., None], hist, 0.0)
+    new_idx = jnp.array([[2, 3, 1, 4], [4, 0, 4, 4], [3, 4, 4, 4], [0, 4, 4, 4]])
+    out = np.asarray(remap_history(old_idx, new_idx, hist))
+    assert np.array_equal(out[0, 0], hist[0, 1]) and np.array_equal(out[0, 2], hist[0, 0])
+    assert np.all(out[0, 1] == 0)  # new partner 3: a fresh spring
+    assert np.array_equal(out[1, 1], hist[1, 0])
+    assert np.all(out[2] == 0) and np.all(out[3] == 0)
+    assert np.all(out[0, 3] == 0)  # padding never inherits a spring
+
+
+@pytest.mark.parametrize("walls", ["fixed"])
+def test_fixed_walls_never_move(walls):
+    positions, velocities, box = lattice_gas(seed=4, speed=0.1)
+    sim = make_compaction(positions, velocities, box, walls=walls, **reduced_fc(0.002))
+    start = np.asarray(sim.state.walls).copy()
+    sim.advance_steps(2000)
+    assert sim.wall_contact_count() >= 0
+    assert np.array_equal(np.asarray(sim.state.walls), start)
+    assert np.all(np.asarray(sim.state.wall_velocities) == 0)
