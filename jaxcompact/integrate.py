@@ -10,6 +10,7 @@ sees only chunk ends.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -96,6 +97,7 @@ class ChunkInfo(NamedTuple):
     too_fast: jnp.ndarray  # one step would move a particle more than skin/2 from a fresh list
 
 
+@functools.cache
 def make_advance(physics: Physics, skin: float):
     """Compiled ``advance(state, neighbors, params, n_steps) -> (state, neighbors, info)``.
 
@@ -140,3 +142,11 @@ def make_advance(physics: Physics, skin: float):
         return state, neighbors, ChunkInfo(overflow, rebuilds, idle >= 2)
 
     return jax.jit(advance)
+
+
+@functools.cache
+def make_helpers(physics: Physics):
+    """Compiled force evaluation and kinetic energy, shared by every system of a physics."""
+    forces = jax.jit(lambda s, idx, p: compute_forces(s, idx, p, physics))
+    kinetic = jax.jit(lambda s, p: kinetic_energy(s, p, physics))
+    return forces, kinetic

@@ -9,8 +9,14 @@ are still found (the free-space distance removes the false candidates).
 
 from __future__ import annotations
 
+import warnings
+
 import jax.numpy as jnp
 import numpy as np
+
+# jax-md scatters int64 cell ids into int32 buffers when x64 is on; the ids are small.
+warnings.filterwarnings("ignore", message="scatter inputs have incompatible types",
+                        category=FutureWarning)
 
 #: Headroom of the cell grid around the initial box (walls may move outward at low p).
 BOX_MARGIN = 0.1

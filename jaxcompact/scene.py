@@ -48,8 +48,10 @@ KEYS: dict[str, tuple[type | tuple[type, ...], Any, str]] = {
     "pressure_mpa": ((int, float), 0.1, "applied wall pressure p [MPa] (> 0)"),
     "sigma_e_mpa": ((int, float), 1.0e4, "elastic stress sigma_e = k_n/d [MPa] (> 0)"),
     "friction": ((int, float), 0.4, "Coulomb friction coefficient mu (>= 0)"),
-    "alpha_n": ((int, float), None, "normal damping ratio alpha_n in [0, 1); default from restitution"),
-    "restitution": ((int, float), None, "nominal restitution eps_n in (0, 1]; default sqrt(0.2)"),
+    "alpha_n": ((int, float), None,
+                "normal damping ratio alpha_n in [0, 1); default from restitution"),
+    "restitution": ((int, float), None,
+                    "nominal restitution eps_n in (0, 1]; default sqrt(0.2)"),
     "kt_over_kn": ((int, float), 1.5, "tangential / normal stiffness k_t/k_n (> 0)"),
     "wall_mass_ratio": ((int, float), 96.0, "wall mass / particle mass m_w/m (> 0)"),
     "initial_void_ratio": ((int, float), 1.72, "initial void ratio e_i in [1.2, 20]"),
@@ -64,7 +66,8 @@ KEYS: dict[str, tuple[type | tuple[type, ...], Any, str]] = {
     "walls": (str, "pressure", '"pressure" (walls pushed by p S) or "fixed" (walls never move)'),
     "initial_state": (str, "", "HDF5 file with positions, velocities, optional spins, attr box_m"),
     "seed": (int, 0, "random seed of the packing and the velocity directions (>= 0)"),
-    "dt_factor": ((int, float), 0.05, "time step as a fraction of the binary contact time, (0, 0.2]"),
+    "dt_factor": ((int, float), 0.05,
+                  "time step as a fraction of the binary contact time, (0, 0.2]"),
     "stop_ratio": ((int, float), 2.0e-7, "stop when KE/E_el falls below this (0: run max_steps)"),
     "max_steps": (int, 1_000_000, "step cap (>= 1)"),
     "dtype": (str, "float64", '"float64" or "float32"'),
@@ -165,7 +168,8 @@ class Scene:
         _require("dt_factor", 0.0 < c["dt_factor"] <= 0.2, "in (0, 0.2]", c["dt_factor"])
         _require("stop_ratio", 0.0 <= c["stop_ratio"] < 1.0, "in [0, 1)", c["stop_ratio"])
         _require("max_steps", c["max_steps"] >= 1, ">= 1", c["max_steps"])
-        _require("dtype", c["dtype"] in ("float32", "float64"), '"float32" or "float64"', c["dtype"])
+        _require("dtype", c["dtype"] in ("float32", "float64"), '"float32" or "float64"',
+                 c["dtype"])
         _require("skin", 0.0 < c["skin"] <= 2.0, "in (0, 2]", c["skin"])
         _require("series_every", c["series_every"] >= 1, ">= 1", c["series_every"])
         return cls(**c)

@@ -11,13 +11,13 @@ import dataclasses
 import math
 import sys
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
 from . import measure
 from .scene import Scene, SceneError
-
 
 #: Minimum growth factor of the neighbour capacity on reallocation.
 GROWTH = 1.25
@@ -130,7 +130,7 @@ class Compaction:
         import jax.numpy as jnp
 
         from .contact import Physics
-        from .integrate import compute_forces, kinetic_energy, make_advance
+        from .integrate import make_advance, make_helpers
         from .neighbors import empty_history, make_neighbor_fns
         from .state import Params, State
 
@@ -147,8 +147,7 @@ class Compaction:
         self.box0 = np.asarray(config["box"], np.float64)
         self.neighbor_fns = make_neighbor_fns(self.box0, scene.skin, capacity_multiplier)
         self.advance = make_advance(self.physics, scene.skin)
-        self._kinetic = jax.jit(lambda s, p: kinetic_energy(s, p, self.physics))
-        self._forces = jax.jit(lambda s, idx, p: compute_forces(s, idx, p, self.physics))
+        self._forces, self._kinetic = make_helpers(self.physics)
         self._empty_history = empty_history
         dt = self.dtype
         positions = jnp.asarray(config["positions"], dt)

@@ -110,7 +110,7 @@ def test_prefactor_is_exact_for_the_equation():
     for alpha in (0.1, 0.25, 0.5):
         c = analytic.critical_velocity_prefactor(alpha)
         for factor, stuck in ((0.999, True), (1.001, False)):
-            def rhs(_, y):
+            def rhs(_, y, alpha=alpha):
                 return [y[1], -y[0] - 2 * alpha * y[1] - 1.0]
 
             def leave(_, y):

@@ -1,0 +1,49 @@
+"""The corners of the campaign grid at tiny N: bounded runs, no NaN, sane diagnostics."""
+
+import itertools
+
+import numpy as np
+import pytest
+
+from jaxcompact.scene import Scene
+from jaxcompact.simulation import Compaction
+
+N = 30
+STEPS = 3000
+
+CORNERS = [dict(sigma_c_mpa=c, sigma_e_mpa=e, pressure_mpa=p)
+           for c, e, p in itertools.product((2e-3, 4e2), (5e2, 2e5), (0.01, 1.0))]
+EXTRA = [
+    dict(sigma_c_mpa=1.0, sigma_e_mpa=1e4, pressure_mpa=0.1, alpha_n=0.01),
+    dict(sigma_c_mpa=1.0, sigma_e_mpa=1e4, pressure_mpa=0.1, alpha_n=0.95),
+    dict(sigma_c_mpa=1.0, sigma_e_mpa=1e4, pressure_mpa=0.1, friction=0.0),
+]
+
+
+def run(keys):
+    scene = Scene.from_dict(dict(n_particles=N, seed=2, max_steps=STEPS, series_every=1000,
+                                 **keys))
+    return scene, Compaction(scene).run()
+
+
+@pytest.mark.parametrize("keys", CORNERS + EXTRA, ids=lambda k: ",".join(
+    f"{a}={b:g}" for a, b in k.items()))
+def test_corner_runs_stay_finite_and_sane(keys):
+    scene, result = run(keys)
+    s = result.scalars
+    assert s["status"] == "done", s["failure"]
+    assert s["steps"] == STEPS or s["converged"]
+    for key in ("void_ratio", "Z", "Z_plus", "Z_minus", "kinetic_energy_j", "elastic_energy_j"):
+        assert np.isfinite(s[key]), key
+    assert np.all(np.isfinite(result.final["positions"]))
+    assert 0.0 < s["void_ratio"] < 3.0 * scene.initial_void_ratio
+    assert 0.0 <= s["Z"] <= 14.0
+    assert s["Z_plus"] + s["Z_minus"] == pytest.approx(s["Z"])
+    soft = scene.sigma_c_mpa / scene.sigma_e_mpa > 0.05
+    # Rigid scenes keep centres inside the box; at sigma_c/sigma_e = 0.8 the equilibrium
+    # wall overlap is 0.8 d, so centres sit up to 0.3 d past the planes, never further.
+    pos, box = result.final["positions"], result.final["box_m"]
+    margin = (0.5 if soft else 0.0) * scene.diameter_m
+    assert np.all(pos > -margin) and np.all(pos < box + margin)
+    # soft scenes are warned about, the others are not
+    assert any("range of validity" in w for w in scene.warnings()) is soft

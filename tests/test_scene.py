@@ -1,0 +1,119 @@
+"""Scene validation: every bad value fails with a message naming the key and the range."""
+
+import math
+import subprocess
+import sys
+
+import pytest
+
+from jaxcompact.cli import main
+from jaxcompact.scene import Scene, SceneError, alpha_from_restitution, load_scene
+
+BAD = [
+    ("n_particles", 1, ">= 2"),
+    ("n_particles", 2.5, "integer"),
+    ("sigma_c_mpa", -1.0, ">= 0"),
+    ("sigma_c_mpa", "big", "number"),
+    ("pressure_mpa", 0.0, "> 0"),
+    ("sigma_e_mpa", -5.0, "> 0"),
+    ("sigma_e_mpa", math.inf, "finite"),
+    ("friction", -0.1, ">= 0"),
+    ("alpha_n", 1.0, "[0, 1)"),
+    ("restitution", 0.0, "(0, 1]"),
+    ("restitution", 1.5, "(0, 1]"),
+    ("kt_over_kn", 0.0, "> 0"),
+    ("wall_mass_ratio", 0.0, "> 0"),
+    ("initial_void_ratio", 0.5, "[1.2, 20]"),
+    ("kinetic_pressure_mpa", -1e-4, ">= 0"),
+    ("wall_adhesion", 1, "true or false"),
+    ("diameter_m", 0.0, "> 0"),
+    ("density_kg_m3", -2.0, "> 0"),
+    ("walls", "open", '"pressure" or "fixed"'),
+    ("initial_state", "/nonexistent/state.h5", "existing HDF5"),
+    ("seed", -3, ">= 0"),
+    ("dt_factor", 0.5, "(0, 0.2]"),
+    ("dt_factor", 0.0, "(0, 0.2]"),
+    ("stop_ratio", -1e-7, "[0, 1)"),
+    ("max_steps", 0, ">= 1"),
+    ("dtype", "float16", '"float32" or "float64"'),
+    ("skin", 0.0, "(0, 2]"),
+    ("series_every", 0, ">= 1"),
+    ("colour", "red", "unknown key"),
+]
+
+
+@pytest.mark.parametrize("key, value, message", BAD)
+def test_bad_value_is_rejected_with_its_key_and_range(key, value, message):
+    with pytest.raises(SceneError) as err:
+        Scene.from_dict({key: value})
+    assert err.value.key == key
+    assert f"'{key}'" in str(err.value) and message in str(err.value)
+
+
+def test_alpha_and_restitution_together_are_rejected():
+    with pytest.raises(SceneError, match="not both"):
+        Scene.from_dict({"alpha_n": 0.2, "restitution": 0.5})
+
+
+def test_defaults_and_units():
+    scene = Scene.from_dict({})
+    assert scene.alpha_n == pytest.approx(alpha_from_restitution(math.sqrt(0.2)))
+    assert scene.alpha_n == pytest.approx(0.248, abs=1e-3)
+    red = scene.reduced()
+    assert red["fc"] == pytest.approx(scene.sigma_c_mpa / scene.sigma_e_mpa)
+    assert red["pressure"] == pytest.approx(scene.pressure_mpa / scene.sigma_e_mpa)
+    # p_k = rho phi_i v_k^2 in physical units
+    v_k = red["speed"] * scene.velocity_unit_m_s
+    phi = 1 / (1 + scene.initial_void_ratio)
+    p_k = scene.density_kg_m3 * phi * v_k**2
+    assert p_k == pytest.approx(scene.kinetic_pressure_mpa * 1e6, rel=1e-12)
+    assert scene.eta_star == pytest.approx(scene.sigma_c_mpa / math.sqrt(
+        scene.pressure_mpa * scene.sigma_e_mpa))
+
+
+def test_soft_scene_is_warned_about():
+    scene = Scene.from_dict({"sigma_c_mpa": 8000.0, "sigma_e_mpa": 1e4})
+    assert any("range of validity" in w for w in scene.warnings())
+    assert not Scene.from_dict({}).warnings()
+
+
+def test_scene_file_and_overrides(tmp_path):
+    path = tmp_path / "s.toml"
+    path.write_text("[scene]\nn_particles = 40\npressure_mpa = 0.5\n")
+    scene = load_scene(path, {"seed": 3})
+    assert (scene.n_particles, scene.pressure_mpa, scene.seed) == (40, 0.5, 3)
+    path.write_text("[scene]\nn_particles = 40\n[grid]\nx = [1]\n")
+    with pytest.raises(SceneError, match="unknown table"):
+        load_scene(path)
+    path.write_text("n_particles = \n")
+    with pytest.raises(SceneError, match="not valid TOML"):
+        load_scene(path)
+
+
+@pytest.mark.parametrize("setting, message", [
+    ("pressure_mpa=-1", "'pressure_mpa': must be > 0"),
+    ("walls=open", "'walls'"),
+    ("nonsense", "--set takes key=value"),
+    ("dtype=7", "'dtype': must be a string"),
+])
+def test_cli_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, setting, message):
+    scene = tmp_path / "s.toml"
+    scene.write_text("n_particles = 40\n")
+    out = tmp_path / "run.h5"
+    code = main(["run", str(scene), "--out", str(out), "--set", setting])
+    assert code == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_cli_rejects_bad_input_without_loading_jax(tmp_path):
+    code = (
+        "import sys\n"
+        "from jaxcompact.cli import main\n"
+        f"rc = main(['run', {str(tmp_path / 'missing.toml')!r}, '--out', 'o.h5'])\n"
+        "print(rc, 'jax' in sys.modules, 'jax_md' in sys.modules)\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=60)
+    assert "does not exist" in proc.stderr
+    assert proc.stdout.split() == ["2", "False", "False"]

@@ -1,0 +1,53 @@
+"""Pressure-driven walls: force balance at the end of a converged compaction."""
+
+import numpy as np
+import pytest
+
+from jaxcompact.scene import Scene
+from jaxcompact.simulation import Compaction
+
+
+@pytest.fixture(scope="module")
+def converged_run():
+    scene = Scene.from_dict(dict(n_particles=60, sigma_c_mpa=0.01, pressure_mpa=1.0,
+                                 sigma_e_mpa=500.0, seed=1, max_steps=300_000,
+                                 series_every=5000))
+    return Compaction(scene).run()
+
+
+def test_compaction_converges_and_walls_balance_the_pressure(converged_run):
+    result = converged_run
+    s = result.scalars
+    assert s["converged"] and s["status"] == "done"
+    assert s["void_ratio"] < 1.72 - 0.3  # it did compact
+    contact = result.final["wall_contact_forces_n"]
+    applied = result.final["wall_applied_forces_n"]
+    # At KE/E_el < 2e-7 each wall's residual acceleration is negligible: the particles push
+    # back on every wall with p S to better than 1e-3.
+    assert np.allclose(-contact / applied, 1.0, rtol=0, atol=1e-3)
+    # the applied forces are p S on the final box
+    box = result.final["box_m"]
+    areas = np.array([box[1] * box[2], box[0] * box[2], box[0] * box[1]] * 2)
+    signs = np.array([1, 1, 1, -1, -1, -1])
+    assert np.allclose(applied, signs * 1.0e6 * areas, rtol=1e-9)
+
+
+def test_series_and_final_measures_are_consistent(converged_run):
+    result = converged_run
+    series = result.series
+    assert series["step"][0] == 0 and series["step"][-1] == result.scalars["steps"]
+    assert np.all(np.diff(series["time"]) > 0)
+    assert series["void_ratio"][-1] == pytest.approx(result.scalars["void_ratio"], rel=1e-12)
+    assert result.scalars["Z"] == pytest.approx(series["Z"][-1])
+    assert result.scalars["Z_plus"] + result.scalars["Z_minus"] == pytest.approx(
+        result.scalars["Z"])
+    ke, ee = series["kinetic_energy"][-1], series["elastic_energy"][-1]
+    assert ke < 2e-7 * ee
+    # final positions are inside the final box (walls at 0 and box_m), up to the overlap
+    pos = result.final["positions"]
+    d = result.scene.diameter_m
+    assert np.all(pos > -0.05 * d) and np.all(pos < result.final["box_m"] + 0.05 * d)
+    # the void-ratio profile converges to the global value as the probe grows to the box
+    profile = result.profile["void_ratio"]
+    assert np.all(np.isfinite(profile[5:]))
+    assert len(result.final["contacts"]) == round(result.scalars["Z"] * 60 / 2)
