@@ -4,6 +4,10 @@ Particle-particle and particle-wall contacts call the same :func:`contact_law`; 
 between them (geometry, the partner's velocity, whether adhesion acts) is decided by the
 caller.  Reduced units: k_n = 1 and the damping mass is the particle mass m = 1.
 
+Vectors are component-first: (3, ...) arrays or 3-tuples of arrays, and the law works on
+the three components separately, so every operation is elementwise on long arrays of
+contacts.  XLA on CPUs vectorises and fuses that far better than (..., 3) arrays.
+
 The terms of the law are switched on and off with static flags (:class:`Physics`), so a
 scene without friction has no tangential springs in its compiled program at all.
 """
@@ -52,14 +56,35 @@ class ContactParams(NamedTuple):
 
 
 def dot(a, b):
-    return jnp.sum(a * b, axis=-1)
+    """Dot product of component-first vectors (3, ...) or 3-tuples of arrays."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
-def safe_norm(vec):
-    """|vec| with a zero (not NaN) derivative at vec = 0."""
-    sq = dot(vec, vec)
+def cross(a, b):
+    """Cross product of component-first vectors, as a 3-tuple of arrays."""
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def scale(a, factor):
+    return (a[0] * factor, a[1] * factor, a[2] * factor)
+
+
+def add(a, b):
+    return (a[0] + b[0], a[1] + b[1], a[2] + b[2])
+
+
+def sub(a, b):
+    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
+
+
+def safe_sqrt(sq):
+    """sqrt with a zero (not NaN) derivative at 0."""
     positive = sq > 0
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
+
+
+def norm(vec):
+    return safe_sqrt(dot(vec, vec))
 
 
 def contact_law(
@@ -76,18 +101,18 @@ def contact_law(
     """Forces of a batch of contacts.
 
     Args:
-      gap: (...,) normal gap delta_n (< 0 in contact).
-      normal: (..., 3) unit normal from the particle towards its partner.
-      v_rel: (..., 3) velocity of the particle's contact point relative to the partner's.
-      history: (..., 3) tangential spring elongation xi from the previous step (or None
+      gap: (...) normal gap delta_n (< 0 in contact).
+      normal: (3, ...) unit normal from the particle towards its partner.
+      v_rel: (3, ...) velocity of the particle's contact point relative to the partner's.
+      history: (3, ...) tangential spring elongation xi from the previous step (or None
         when ``friction`` is off).
       params: reduced contact parameters.
 
     Returns:
-      f_n (...,): normal force, positive = repulsive (0 out of contact);
-      f_t (..., 3) tangential force on the particle (None without friction);
-      history (..., 3): the new elongation, zero out of contact (None without friction);
-      energy (...,): elastic energy of the normal and tangential springs.
+      f_n (...): normal force, positive = repulsive (0 out of contact);
+      f_t (3, ...): tangential force on the particle (None without friction);
+      history (3, ...): the new elongation, zero out of contact (None without friction);
+      energy (...): elastic energy of the normal and tangential springs.
 
     Caveat: the force on the particle is ``-f_n * normal + f_t``; the partner receives its
     negative.  Coulomb's limit uses only the elastic repulsion f_e = -k_n delta_n.
@@ -106,20 +131,19 @@ def contact_law(
         return f_n, None, None, energy
 
     # Bring the old spring into the new tangent plane, keeping its length (SPEC 2).
-    old_length = safe_norm(history)
-    projected = history - dot(history, normal)[..., None] * normal
-    projected_length = safe_norm(projected)
-    scale = jnp.where(projected_length > 0, old_length / jnp.where(projected_length > 0,
-                                                                   projected_length, 1.0), 0.0)
-    xi = projected * scale[..., None]
-    v_tangent = v_rel - dot(v_rel, normal)[..., None] * normal
-    xi = xi + v_tangent * params.dt
-    f_t = -params.kt * xi
-    f_t_size = safe_norm(f_t)
+    old_sq = dot(history, history)
+    projected = sub(history, scale(normal, dot(history, normal)))
+    projected_sq = dot(projected, projected)
+    keep = projected_sq > 0
+    length_ratio = jnp.where(
+        keep, safe_sqrt(old_sq) / safe_sqrt(jnp.where(keep, projected_sq, 1.0)), 0.0)
+    v_tangent = sub(v_rel, scale(normal, dot(v_rel, normal)))
+    xi = add(scale(projected, length_ratio), scale(v_tangent, params.dt))
+    f_t_size = params.kt * norm(xi)
     limit = params.mu * f_elastic
     sliding = f_t_size > limit
-    shrink = jnp.where(sliding, limit / jnp.where(sliding, f_t_size, 1.0), 1.0)
-    xi = jnp.where(touching[..., None], xi * shrink[..., None], 0.0)
-    f_t = -params.kt * xi
+    shrink = jnp.where(touching,
+                       jnp.where(sliding, limit / jnp.where(sliding, f_t_size, 1.0), 1.0), 0.0)
+    xi = scale(xi, shrink)
     energy = energy + 0.5 * params.kt * dot(xi, xi)
-    return f_n, f_t, xi, energy
+    return f_n, jnp.stack(scale(xi, -params.kt)), jnp.stack(xi), energy

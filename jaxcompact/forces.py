@@ -1,4 +1,9 @@
-"""Total forces and torques: neighbour-slot pairs plus the six walls, one contact law."""
+"""Total forces and torques: neighbour-slot pairs plus the six walls, one contact law.
+
+Inside this module vectors are component-first and particles last: (3, slot, N).  XLA on
+CPUs vectorises along the last axis, which must therefore be the long one (N), not the
+handful of neighbour slots.  Per-particle results are returned as (N, 3) like the State.
+"""
 
 from __future__ import annotations
 
@@ -6,16 +11,16 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from . import walls as wall_geometry
-from .contact import ContactParams, Physics, contact_law, safe_norm
+from .contact import ContactParams, Physics, add, contact_law, cross, dot, safe_sqrt, scale
+from .walls import forces_on_walls, nearest_walls
 
 
 class ForceResult(NamedTuple):
     forces: jnp.ndarray  # (N, 3)
     torques: jnp.ndarray  # (N, 3)
     wall_contact_forces: jnp.ndarray  # (6,) along +e_a, from particles only
-    history: jnp.ndarray | None
-    wall_history: jnp.ndarray | None
+    history: jnp.ndarray | None  # (3, M, N)
+    wall_history: jnp.ndarray | None  # (3, 3, N)
     elastic: jnp.ndarray  # scalar, all springs
 
 
@@ -23,14 +28,30 @@ def contact_params(params) -> ContactParams:
     return ContactParams(params.fc, params.alpha_n, params.kt, params.mu, params.dt)
 
 
+def _gather(columns, partner):
+    """(3, N) -> 3-tuple of (M, N): one 1-D gather per component (fast on CPUs)."""
+    return tuple(columns[k][partner] for k in range(3))
+
+
+def _per_particle(vec):
+    """Sum a 3-tuple of (slot, N) arrays over the slots into (N, 3)."""
+    return jnp.stack([jnp.sum(c, axis=0) for c in vec], axis=1)
+
+
 def pair_geometry(positions, idx):
-    """Gap (N, M), unit normal i -> j (N, M, 3), safe partner index and validity mask."""
+    """Gap (M, N), unit normal i -> j (3-tuple of (M, N)), partner index and validity mask.
+
+    ``idx`` is jax-md's Dense list (N, M); slot s of particle i is element [s, i] here.
+    """
     n = positions.shape[0]
-    valid = idx < n
-    partner = jnp.where(valid, idx, 0)
-    separation = positions[partner] - positions[:, None, :]
-    distance = safe_norm(separation)
-    normal = separation / jnp.where(distance > 0, distance, 1.0)[..., None]
+    slots = idx.T
+    valid = slots < n
+    partner = jnp.where(valid, slots, 0)
+    columns = positions.T
+    others = _gather(columns, partner)
+    separation = tuple(others[k] - columns[k][None, :] for k in range(3))
+    distance = safe_sqrt(dot(separation, separation))
+    normal = scale(separation, 1.0 / jnp.where(distance > 0, distance, 1.0))
     gap = jnp.where(valid, distance - 1.0, 1.0)
     return gap, normal, partner, valid
 
@@ -40,45 +61,61 @@ def pair_forces(positions, velocities, spins, idx, history, params, physics: Phy
 
     Each pair sits in both rows, so each row computes the force on its own particle: no
     scatter, and the two evaluations are exact negatives of each other.
+    Returns forces (N, 3), torques (N, 3) or None, the new history (3, M, N), energy.
     """
     gap, normal, partner, _ = pair_geometry(positions, idx)
-    v_rel = velocities[:, None, :] - velocities[partner]
+    v_cols = velocities.T
+    v_partner = _gather(v_cols, partner)
+    v_rel = tuple(v_cols[k][None, :] - v_partner[k] for k in range(3))
     if physics.friction:
-        spin_sum = spins[:, None, :] + spins[partner]
-        v_rel = v_rel + 0.5 * jnp.cross(spin_sum, normal)
+        w_cols = spins.T
+        w_partner = _gather(w_cols, partner)
+        spin_sum = tuple(w_cols[k][None, :] + w_partner[k] for k in range(3))
+        v_rel = add(v_rel, scale(cross(spin_sum, normal), 0.5))
     f_n, f_t, history, energy = contact_law(
         gap, normal, v_rel, history, contact_params(params),
         friction=physics.friction, adhesion=physics.adhesion, damping=physics.damping,
     )
-    force = -f_n[..., None] * normal
+    force = scale(normal, -f_n)
     torque = None
     if physics.friction:
-        force = force + f_t
-        torque = 0.5 * jnp.sum(jnp.cross(normal, f_t), axis=1)
-    return jnp.sum(force, axis=1), torque, history, 0.5 * jnp.sum(energy)
+        force = add(force, f_t)
+        torque = 0.5 * _per_particle(cross(normal, f_t))
+    return _per_particle(force), torque, history, 0.5 * jnp.sum(energy)
 
 
 def wall_forces(positions, velocities, spins, walls, wall_velocities, wall_history, params,
                 physics: Physics):
-    gap = wall_geometry.wall_gaps(positions, walls)
-    normal = jnp.asarray(wall_geometry.WALL_NORMALS, positions.dtype)
-    normal_b = jnp.broadcast_to(normal, gap.shape + (3,))
-    v_rel = velocities[:, None, :]
+    """Forces from the walls: each particle has one contact slot per axis (nearer wall).
+
+    Returns forces (N, 3), torques or None, the (6,) normal force on each wall along +e_a,
+    the new wall history (3, 3, N) and the elastic energy.
+    """
+    gap, near_hi = nearest_walls(positions, walls)
+    gap, near_hi = gap.T, near_hi.T  # (axis, N)
+    sign = jnp.where(near_hi, 1.0, -1.0).astype(positions.dtype)  # normal along its axis
+    eye = jnp.eye(3, dtype=positions.dtype)
+    # component c of the normal of the contact on axis a: eye[c, a] * sign[a]
+    normal = tuple(eye[c][:, None] * sign for c in range(3))
+    v_cols = velocities.T
+    v_rel = tuple(jnp.broadcast_to(v_cols[c][None, :], gap.shape) for c in range(3))
     if physics.moving_walls:
-        v_rel = v_rel - wall_geometry.wall_velocity_vectors(wall_velocities)[None]
+        wall_speed = jnp.where(near_hi, wall_velocities[3:, None], wall_velocities[:3, None])
+        v_rel = tuple(v_rel[c] - eye[c][:, None] * wall_speed for c in range(3))
     if physics.friction:
-        v_rel = v_rel + 0.5 * jnp.cross(spins[:, None, :], normal_b)
+        w_cols = spins.T
+        v_rel = add(v_rel, scale(cross(tuple(w[None, :] for w in w_cols), normal), 0.5))
     f_n, f_t, wall_history, energy = contact_law(
-        gap, normal_b, v_rel, wall_history, contact_params(params),
+        gap, normal, v_rel, wall_history, contact_params(params),
         friction=physics.friction, adhesion=physics.wall_adhesion, damping=physics.damping,
     )
-    force = -f_n[..., None] * normal_b
+    force = scale(normal, -f_n)
     torque = None
     if physics.friction:
-        force = force + f_t
-        torque = 0.5 * jnp.sum(jnp.cross(normal_b, f_t), axis=1)
-    on_walls = wall_geometry.contact_forces_on_walls(f_n)
-    return jnp.sum(force, axis=1), torque, on_walls, wall_history, jnp.sum(energy)
+        force = add(force, f_t)
+        torque = 0.5 * _per_particle(cross(normal, f_t))
+    on_walls = forces_on_walls(f_n.T, near_hi.T)
+    return _per_particle(force), torque, on_walls, wall_history, jnp.sum(energy)
 
 
 def total_forces(positions, velocities, spins, walls, wall_velocities, idx, history,

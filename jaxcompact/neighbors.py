@@ -41,8 +41,8 @@ def make_neighbor_fns(box_lengths, skin: float, capacity_multiplier: float = 1.2
 def remap_history(old_idx, new_idx, history):
     """Move each spring to the slot its partner occupies in the new list.
 
-    ``history[i, s]`` belongs to pair (i, old_idx[i, s]); the result's ``[i, t]`` belongs
-    to (i, new_idx[i, t]) and is zero for a partner that was not in the old list.  Exact
+    ``history[:, s, i]`` belongs to pair (i, old_idx[i, s]); the result's ``[:, t, i]``
+    belongs to (i, new_idx[i, t]) and is zero for a partner that was not in the old list.  Exact
     (no spring is lost while the pair stays within the list's cutoff).
     """
     if history is None:
@@ -50,8 +50,9 @@ def remap_history(old_idx, new_idx, history):
     n = old_idx.shape[0]
     match = (new_idx[:, :, None] == old_idx[:, None, :]) & (new_idx[:, :, None] < n)
     # A partner appears at most once per row, so this sum picks one slot or none.
-    return jnp.einsum("ito,iod->itd", match.astype(history.dtype), history)
+    return jnp.einsum("ito,doi->dti", match.astype(history.dtype), history)
 
 
 def empty_history(idx, dtype):
-    return jnp.zeros(idx.shape + (3,), dtype)
+    """Springs (3, M, N) aligned with the slots of the Dense list ``idx`` (N, M)."""
+    return jnp.zeros((3, idx.shape[1], idx.shape[0]), dtype)

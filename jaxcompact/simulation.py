@@ -161,7 +161,7 @@ class Compaction:
             spins=jnp.asarray(config["spins"], dt) if friction else zeros,
             forces=zeros, torques=zeros,
             history=empty_history(self.neighbors.idx, dt) if friction else None,
-            wall_history=jnp.zeros((positions.shape[0], 6, 3), dt) if friction else None,
+            wall_history=jnp.zeros((3, 3, positions.shape[0]), dt) if friction else None,
             walls=walls, wall_velocities=jnp.zeros(6, dt), wall_forces=jnp.zeros(6, dt),
             reference_positions=positions, step=jnp.asarray(0, jnp.int64),
             kinetic=jnp.asarray(0.0, dt), elastic=jnp.asarray(0.0, dt),
@@ -221,13 +221,13 @@ class Compaction:
         state = self.state
         idx = self.neighbors.idx
         gap, normal, partner, valid = pair_geometry(state.positions, idx)
-        gap = np.asarray(gap)
+        gap = np.asarray(gap).T  # (N, M) like idx
         idx_np = np.asarray(idx)
         n = idx_np.shape[0]
         rows = np.repeat(np.arange(n)[:, None], idx_np.shape[1], axis=1)
-        touching = (gap < 0) & np.asarray(valid) & (rows < idx_np)
+        touching = (gap < 0) & np.asarray(valid).T & (rows < idx_np)
         i, j = rows[touching], idx_np[touching]
-        normal = np.asarray(normal)[touching]
+        normal = np.transpose(np.asarray(normal), (2, 1, 0))[touching]
         v = np.asarray(state.velocities)
         w = np.asarray(state.spins)
         v_rel = v[i] - v[j] + 0.5 * np.cross(w[i] + w[j], normal)
@@ -239,15 +239,17 @@ class Compaction:
         if self.physics.adhesion:
             f_n -= p["fc"]
         if self.physics.friction:
-            f_t = p["kt"] * np.linalg.norm(np.asarray(state.history)[touching], axis=-1)
+            springs = np.transpose(np.asarray(state.history), (2, 1, 0))[touching]
+            f_t = p["kt"] * np.linalg.norm(springs, axis=-1)
         else:
             f_t = np.zeros_like(f_n)
         return {"i": i, "j": j, "f_n": f_n, "f_t": f_t, "gap": gap[touching]}
 
     def wall_contact_count(self) -> int:
-        from .walls import wall_gaps
+        from .walls import nearest_walls
 
-        return int(np.sum(np.asarray(wall_gaps(self.state.positions, self.state.walls)) < 0))
+        gaps, _ = nearest_walls(self.state.positions, self.state.walls)
+        return int(np.sum(np.asarray(gaps) < 0))
 
     def snapshot(self) -> dict[str, Any]:
         state = self.state

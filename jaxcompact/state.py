@@ -11,9 +11,11 @@ class State(NamedTuple):
     """Dynamic state of one system.
 
     positions, velocities, spins, forces, torques: (N, 3).
-    history: (N, M, 3) tangential spring of the contact in each neighbour slot (slot s of
-      row i holds the spring of pair (i, neighbours.idx[i, s])), or None without friction.
-    wall_history: (N, 6, 3) springs of particle-wall contacts, or None without friction.
+    history: (3, M, N) tangential spring of the contact in each neighbour slot
+      (history[:, s, i] is the spring of pair (i, neighbours.idx[i, s])), or None without
+      friction.  Component-first and particle-last, like every array in the force code.
+    wall_history: (3, 3, N) springs of the contact with the nearer wall of each axis, or
+      None without friction.
     walls, wall_velocities, wall_forces: (6,) (see :mod:`jaxcompact.walls`).
     reference_positions: (N, 3) positions at the last neighbour-list build.
     step: int scalar.  kinetic, elastic: energies after the last step.

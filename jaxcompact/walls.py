@@ -1,21 +1,13 @@
 """Six flat walls that move along their own normals, pushed inward by p S(t).
 
 Wall order everywhere: (x_lo, y_lo, z_lo, x_hi, y_hi, z_hi); the box on axis a spans
-[walls[a], walls[a + 3]].  A wall's coordinate is the position of its plane, and its
-"outward" force is positive along +e_a for the hi walls and -e_a for the lo walls.
+[walls[a], walls[a + 3]].  A wall's coordinate is the position of its plane; forces on
+walls are given along +e_a, so the particles push a lo wall negative and a hi wall positive.
 """
 
 from __future__ import annotations
 
 import jax.numpy as jnp
-import numpy as np
-
-#: Unit normal of each wall as seen from a particle (pointing from the particle to the wall).
-WALL_NORMALS = np.array(
-    [[-1, 0, 0], [0, -1, 0], [0, 0, -1], [1, 0, 0], [0, 1, 0], [0, 0, 1]], dtype=np.float64
-)
-#: +1 for hi walls, -1 for lo walls: the sign of the wall normal along its axis.
-WALL_SIGNS = np.array([-1, -1, -1, 1, 1, 1], dtype=np.float64)
 
 
 def box_lengths(walls):
@@ -33,24 +25,23 @@ def wall_areas(walls):
     return jnp.concatenate([areas, areas], axis=-1)
 
 
-def wall_gaps(positions, walls):
-    """(N, 6) normal gaps: centre-to-plane distance minus the radius 1/2."""
-    lo = positions - walls[:3] - 0.5
-    hi = walls[3:] - positions - 0.5
-    return jnp.concatenate([lo, hi], axis=-1)
+def nearest_walls(positions, walls):
+    """Gap (N, 3) of each particle to the nearer wall of each axis, and whether that is the
+    hi wall.  A sphere touches at most one wall per axis while the box is wider than d."""
+    gap_lo = positions - walls[:3] - 0.5
+    gap_hi = walls[3:] - positions - 0.5
+    near_hi = gap_hi < gap_lo
+    return jnp.where(near_hi, gap_hi, gap_lo), near_hi
 
 
-def wall_velocity_vectors(wall_velocities):
-    """(6, 3) velocity vector of each wall (it moves along its axis only)."""
-    axes = jnp.abs(jnp.asarray(WALL_NORMALS, wall_velocities.dtype))
-    return wall_velocities[:, None] * axes
+def forces_on_walls(normal_forces, near_hi):
+    """(6,) force along +e_a on each wall from the (N, 3) nearest-wall normal forces."""
+    on_lo = -jnp.sum(jnp.where(near_hi, 0.0, normal_forces), axis=0)
+    on_hi = jnp.sum(jnp.where(near_hi, normal_forces, 0.0), axis=0)
+    return jnp.concatenate([on_lo, on_hi])
 
 
 def pressure_forces(walls, pressure):
     """(6,) applied force on each wall along +e_a: p S pushes every wall inward."""
-    return -jnp.asarray(WALL_SIGNS, walls.dtype) * pressure * wall_areas(walls)
-
-
-def contact_forces_on_walls(normal_forces):
-    """(6,) force along +e_a on each wall from (N, 6) particle-wall normal forces f_n."""
-    return jnp.asarray(WALL_SIGNS, normal_forces.dtype) * jnp.sum(normal_forces, axis=0)
+    signs = jnp.asarray([1, 1, 1, -1, -1, -1], walls.dtype)
+    return signs * pressure * wall_areas(walls)

@@ -22,14 +22,18 @@ def cluster(seed=3, n=12):
     x = rng.uniform(0, 1.6, (n, 3))
     v = rng.normal(0, 0.01, (n, 3))
     w = rng.normal(0, 0.02, (n, 3))
-    hist = rng.normal(0, 1e-3, (n, n - 1, 3))
+    hist = rng.normal(0, 1e-3, (3, n - 1, n))  # component, slot, particle
     idx = np.asarray(all_pairs(n))
     # springs of the pair (i, j) and (j, i) are opposite, as the dynamics keeps them
     for i in range(n):
         for s, j in enumerate(idx[i]):
             if j < i:
-                hist[i, s] = -hist[j, list(idx[j]).index(i)]
+                hist[:, s, i] = -hist[:, list(idx[j]).index(i), j]
     return [jnp.asarray(a) for a in (x, v, w, hist)]
+
+
+def rotate_history(hist, rot):
+    return jnp.einsum("ab,bsi->asi", rot, hist)
 
 
 def rotation(seed=7):
@@ -43,11 +47,11 @@ def test_forces_rotate_with_the_configuration():
     f, t, h, e = pair_forces(x, v, w, idx, hist, PARAMS, Physics())
     assert float(jnp.abs(f).max()) > 1e-3  # there are real contacts
     rot = rotation()
-    fr, tr, hr, er = pair_forces(x @ rot.T, v @ rot.T, w @ rot.T, idx, hist @ rot.T, PARAMS,
-                                 Physics())
+    fr, tr, hr, er = pair_forces(x @ rot.T, v @ rot.T, w @ rot.T, idx,
+                                 rotate_history(hist, rot), PARAMS, Physics())
     assert np.allclose(fr, f @ rot.T, atol=1e-14)
     assert np.allclose(tr, t @ rot.T, atol=1e-14)
-    assert np.allclose(hr, h @ rot.T, atol=1e-14)
+    assert np.allclose(hr, rotate_history(h, rot), atol=1e-14)
     assert float(er) == pytest.approx(float(e), rel=1e-12)
 
 
@@ -63,11 +67,11 @@ def test_forces_are_unchanged_by_translation():
 
 def test_newtons_third_law_holds_exactly_for_swapped_pairs():
     rng = np.random.default_rng(1)
-    n = jnp.asarray(rng.normal(size=(50, 3)))
-    n = n / jnp.linalg.norm(n, axis=-1, keepdims=True)
+    n = jnp.asarray(rng.normal(size=(3, 50)))
+    n = n / jnp.linalg.norm(n, axis=0, keepdims=True)
     gap = jnp.asarray(rng.uniform(-0.05, 0.01, 50))
-    v_rel = jnp.asarray(rng.normal(0, 0.05, (50, 3)))
-    xi = jnp.asarray(rng.normal(0, 0.01, (50, 3)))
+    v_rel = jnp.asarray(rng.normal(0, 0.05, (3, 50)))
+    xi = jnp.asarray(rng.normal(0, 0.01, (3, 50)))
     cp = ContactParams(*(jnp.asarray(a) for a in (0.01, 0.25, 1.5, 0.4, 0.05)))
     flags = dict(friction=True, adhesion=True, damping=True)
     fn, ft, h, e = contact_law(gap, n, v_rel, xi, cp, **flags)
@@ -95,7 +99,7 @@ def test_switched_off_terms_are_absent_not_zeroed():
     assert np.allclose(f, expected, atol=1e-15)
 
 
-def test_wall_forces_rotate_into_each_wall_consistently():
+def test_each_wall_pushes_its_particle_inward_and_is_pushed_outward():
     """A particle pressed on each of the six walls feels the same normal force inward."""
     walls = jnp.array([0.0, 0.0, 0.0, 4.0, 4.0, 4.0])
     depth = 0.01

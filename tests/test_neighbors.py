@@ -25,7 +25,7 @@ def all_pairs_reference(sim, steps):
     """The same system integrated with every pair in every row and no rebuild at all."""
     n = sim.scene.n_particles
     idx = jnp.asarray(np.array([[j for j in range(n) if j != i] for i in range(n)]))
-    state = sim.state._replace(history=jnp.zeros((n, n - 1, 3)))
+    state = sim.state._replace(history=jnp.zeros((3, n - 1, n)))
     state = compute_forces(state, idx, sim.params, sim.physics)
 
     @jax.jit
@@ -54,7 +54,7 @@ def test_rebuilding_list_matches_all_pairs_reference():
         for s, j in enumerate(idx[i]):
             if j < n:
                 ref_slot = j if j < i else j - 1
-                assert np.allclose(hist[i, s], ref_hist[i, ref_slot], atol=1e-10)
+                assert np.allclose(hist[:, s, i], ref_hist[:, ref_slot, i], atol=1e-10)
 
 
 def test_overflow_is_recovered_without_changing_the_result():
@@ -73,7 +73,9 @@ def test_remap_moves_springs_with_their_partners():
     hist = jnp.arange(4 * 3 * 3, dtype=jnp.float64).reshape(4, 3, 3) + 1.0
     hist = jnp.where((old_idx < 4)[..., None], hist, 0.0)
     new_idx = jnp.array([[2, 3, 1, 4], [4, 0, 4, 4], [3, 4, 4, 4], [0, 4, 4, 4]])
-    out = np.asarray(remap_history(old_idx, new_idx, hist))
+    # stored as (component, slot, particle)
+    out = np.transpose(np.asarray(remap_history(old_idx, new_idx, hist.transpose(2, 1, 0))),
+                       (2, 1, 0))
     assert np.array_equal(out[0, 0], hist[0, 1]) and np.array_equal(out[0, 2], hist[0, 0])
     assert np.all(out[0, 1] == 0)  # new partner 3: a fresh spring
     assert np.array_equal(out[1, 1], hist[1, 0])
