@@ -87,6 +87,12 @@ def norm(vec):
     return safe_sqrt(dot(vec, vec))
 
 
+def safe_rsqrt(sq):
+    """1/sqrt(sq) where sq > 0, else 0 (one rsqrt instead of a sqrt and a division)."""
+    positive = sq > 0
+    return jnp.where(positive, jax.lax.rsqrt(jnp.where(positive, sq, 1.0)), 0.0)
+
+
 def contact_law(
     gap,
     normal,
@@ -133,17 +139,15 @@ def contact_law(
     # Bring the old spring into the new tangent plane, keeping its length (SPEC 2).
     old_sq = dot(history, history)
     projected = sub(history, scale(normal, dot(history, normal)))
-    projected_sq = dot(projected, projected)
-    keep = projected_sq > 0
-    length_ratio = jnp.where(
-        keep, safe_sqrt(old_sq) / safe_sqrt(jnp.where(keep, projected_sq, 1.0)), 0.0)
+    length_ratio = safe_sqrt(old_sq) * safe_rsqrt(dot(projected, projected))
     v_tangent = sub(v_rel, scale(normal, dot(v_rel, normal)))
     xi = add(scale(projected, length_ratio), scale(v_tangent, params.dt))
-    f_t_size = params.kt * norm(xi)
+    xi_sq = dot(xi, xi)
     limit = params.mu * f_elastic
-    sliding = f_t_size > limit
+    # Coulomb: |k_t xi| > mu f_e  <=>  k_t^2 xi^2 > (mu f_e)^2 (both sides >= 0)
+    sliding = params.kt**2 * xi_sq > limit**2
     shrink = jnp.where(touching,
-                       jnp.where(sliding, limit / jnp.where(sliding, f_t_size, 1.0), 1.0), 0.0)
+                       jnp.where(sliding, limit * safe_rsqrt(params.kt**2 * xi_sq), 1.0), 0.0)
     xi = scale(xi, shrink)
     energy = energy + 0.5 * params.kt * dot(xi, xi)
     return f_n, jnp.stack(scale(xi, -params.kt)), jnp.stack(xi), energy

@@ -11,7 +11,16 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from .contact import ContactParams, Physics, add, contact_law, cross, dot, safe_sqrt, scale
+from .contact import (
+    ContactParams,
+    Physics,
+    add,
+    contact_law,
+    cross,
+    dot,
+    safe_rsqrt,
+    scale,
+)
 from .walls import forces_on_walls, nearest_walls
 
 
@@ -50,8 +59,10 @@ def pair_geometry(positions, idx):
     columns = positions.T
     others = _gather(columns, partner)
     separation = tuple(others[k] - columns[k][None, :] for k in range(3))
-    distance = safe_sqrt(dot(separation, separation))
-    normal = scale(separation, 1.0 / jnp.where(distance > 0, distance, 1.0))
+    distance_sq = dot(separation, separation)
+    inverse = safe_rsqrt(distance_sq)
+    distance = distance_sq * inverse
+    normal = scale(separation, inverse)
     gap = jnp.where(valid, distance - 1.0, 1.0)
     return gap, normal, partner, valid
 
