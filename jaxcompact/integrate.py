@@ -27,10 +27,15 @@ from .walls import pressure_forces
 INERTIA = 0.1
 
 
+def rotational_energy(state: State, physics: Physics):
+    if not physics.friction:
+        return jnp.zeros((), state.velocities.dtype)
+    return 0.5 * INERTIA * jnp.sum(state.spins**2)
+
+
 def kinetic_energy(state: State, params: Params, physics: Physics):
-    energy = 0.5 * jnp.sum(state.velocities**2)
-    if physics.friction:
-        energy = energy + 0.5 * INERTIA * jnp.sum(state.spins**2)
+    """Translational and rotational energy of the particles plus the walls' (SPEC 1)."""
+    energy = 0.5 * jnp.sum(state.velocities**2) + rotational_energy(state, physics)
     if physics.moving_walls:
         energy = energy + 0.5 * params.wall_mass * jnp.sum(state.wall_velocities**2)
     return energy
@@ -71,12 +76,18 @@ def step(state: State, idx, params: Params, physics: Physics) -> State:
         wall_velocities = state.wall_velocities + (half / params.wall_mass) * state.wall_forces
     state = state._replace(velocities=velocities, spins=spins, wall_velocities=wall_velocities,
                            step=state.step + 1)
-    return state._replace(kinetic=kinetic_energy(state, params, physics))
+    return state._replace(kinetic=kinetic_energy(state, params, physics),
+                          rotational=rotational_energy(state, physics))
+
+
+def stop_energy(state: State, params: Params):
+    """Kinetic energy the stop test compares: all of it, or without the spins' share."""
+    return state.kinetic - (1.0 - params.rotation_in_stop) * state.rotational
 
 
 def converged(state: State, params: Params):
     """The SPEC stop test KE/E_el < stop_ratio (never met with stop_ratio = 0)."""
-    return (state.elastic > 0) & (state.kinetic < params.stop_ratio * state.elastic)
+    return (state.elastic > 0) & (stop_energy(state, params) < params.stop_ratio * state.elastic)
 
 
 def blown_up(state: State):
@@ -148,5 +159,6 @@ def make_advance(physics: Physics, skin: float):
 def make_helpers(physics: Physics):
     """Compiled force evaluation and kinetic energy, shared by every system of a physics."""
     forces = jax.jit(lambda s, idx, p: compute_forces(s, idx, p, physics))
-    kinetic = jax.jit(lambda s, p: kinetic_energy(s, p, physics))
+    kinetic = jax.jit(lambda s, p: s._replace(kinetic=kinetic_energy(s, p, physics),
+                                              rotational=rotational_energy(s, physics)))
     return forces, kinetic

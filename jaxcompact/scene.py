@@ -69,6 +69,12 @@ KEYS: dict[str, tuple[type | tuple[type, ...], Any, str]] = {
     "dt_factor": ((int, float), 0.05,
                   "time step as a fraction of the binary contact time, (0, 0.2]"),
     "stop_ratio": ((int, float), 2.0e-7, "stop when KE/E_el falls below this (0: run max_steps)"),
+    "stop_counts_rotation": (bool, True, "whether KE in the stop test includes spin energy"),
+    "stop_rule": (str, "energy", '"energy" (KE/E_el test only) or "stationary" (also stop once '
+                  "e and Z stay within stationary_tol over stationary_window steps)"),
+    "stationary_window": (int, 20000, "steps over which e and Z must be stationary (>= 1)"),
+    "stationary_tol": ((int, float), 1.0e-3,
+                       "relative range of e and Z allowed over the window, (0, 0.1]"),
     "max_steps": (int, 1_000_000, "step cap (>= 1)"),
     "dtype": (str, "float64", '"float64" or "float32"'),
     "skin": ((int, float), 0.2, "neighbour-list skin in diameters, (0, 2]"),
@@ -119,6 +125,10 @@ class Scene:
     seed: int
     dt_factor: float
     stop_ratio: float
+    stop_counts_rotation: bool
+    stop_rule: str
+    stationary_window: int
+    stationary_tol: float
     max_steps: int
     dtype: str
     skin: float
@@ -167,6 +177,12 @@ class Scene:
         _require("seed", c["seed"] >= 0, ">= 0", c["seed"])
         _require("dt_factor", 0.0 < c["dt_factor"] <= 0.2, "in (0, 0.2]", c["dt_factor"])
         _require("stop_ratio", 0.0 <= c["stop_ratio"] < 1.0, "in [0, 1)", c["stop_ratio"])
+        _require("stop_rule", c["stop_rule"] in ("energy", "stationary"),
+                 '"energy" or "stationary"', c["stop_rule"])
+        _require("stationary_window", c["stationary_window"] >= 1, ">= 1",
+                 c["stationary_window"])
+        _require("stationary_tol", 0.0 < c["stationary_tol"] <= 0.1, "in (0, 0.1]",
+                 c["stationary_tol"])
         _require("max_steps", c["max_steps"] >= 1, ">= 1", c["max_steps"])
         _require("dtype", c["dtype"] in ("float32", "float64"), '"float32" or "float64"',
                  c["dtype"])

@@ -165,9 +165,10 @@ class Compaction:
             walls=walls, wall_velocities=jnp.zeros(6, dt), wall_forces=jnp.zeros(6, dt),
             reference_positions=positions, step=jnp.asarray(0, jnp.int64),
             kinetic=jnp.asarray(0.0, dt), elastic=jnp.asarray(0.0, dt),
+            rotational=jnp.asarray(0.0, dt),
         )
         state = self._forces(state, self.neighbors.idx, self.params)
-        self.state = state._replace(kinetic=self._kinetic(state, self.params))
+        self.state = self._kinetic(state, self.params)
         self.reallocations = 0
         self.rebuilds = 0
 
@@ -268,9 +269,10 @@ class Compaction:
         }
 
     def converged(self) -> bool:
-        s = self.state
-        ratio = float(self.params.stop_ratio)
-        return bool(float(s.elastic) > 0 and float(s.kinetic) < ratio * float(s.elastic))
+        """The energy stop test, evaluated exactly as inside the compiled loop."""
+        from .integrate import converged
+
+        return bool(converged(self.state, self.params))
 
     def blown_up(self) -> bool:
         s = self.state
@@ -281,10 +283,18 @@ class Compaction:
         scene = self.scene
         samples = [self.snapshot()]
         failure = ""
+        reason = "max_steps"
         started = time.perf_counter()
         while True:
             step = int(self.state.step)
-            if self.converged() or step >= scene.max_steps:
+            if self.converged():
+                reason = "energy"
+                break
+            if scene.stop_rule == "stationary" and stationary(
+                    samples, scene.stationary_window, scene.stationary_tol):
+                reason = "stationary"
+                break
+            if step >= scene.max_steps:
                 break
             try:
                 self.advance_steps(min(scene.series_every, scene.max_steps - step))
@@ -303,9 +313,9 @@ class Compaction:
         wall_time = time.perf_counter() - started
         if progress is not None:
             progress(samples[-1], final=True)
-        return self._result(samples, failure, wall_time)
+        return self._result(samples, "failed" if failure else reason, failure, wall_time)
 
-    def _result(self, samples, failure: str, wall_time: float) -> Result:
+    def _result(self, samples, reason: str, failure: str, wall_time: float) -> Result:
         scene = self.scene
         d = scene.diameter_m
         n = scene.n_particles
@@ -336,7 +346,8 @@ class Compaction:
             "n_wall_contacts": self.wall_contact_count(),
             "steps": int(state.step),
             "sim_time": int(state.step) * float(self.params.dt) * scene.time_unit_s,
-            "converged": (not failure) and self.converged(),
+            "converged": reason in ("energy", "stationary"),
+            "stop_reason": reason,
             "status": "failed" if failure else "done",
             "failure": failure,
             "kinetic_energy_j": float(state.kinetic) * force_unit * d,
@@ -376,6 +387,21 @@ class Compaction:
         if not self.physics.moving_walls:
             return np.zeros(6)
         return pressure_forces(self.state.walls, self.params.pressure)
+
+
+def stationary(samples: list[dict[str, Any]], window: int, tol: float) -> bool:
+    """True when, over the trailing ``window`` steps, the void ratio and Z each varied by
+    at most ``tol`` relative to their mean (needs samples spanning the whole window)."""
+    last = samples[-1]["step"]
+    if last - samples[0]["step"] < window:
+        return False
+    trailing = [s for s in samples if s["step"] >= last - window]
+    for key in ("void_ratio", "Z"):
+        values = np.array([s[key] for s in trailing])
+        mean = np.mean(values)
+        if mean <= 0 or (values.max() - values.min()) > tol * mean:
+            return False
+    return True
 
 
 def run_scene(scene: Scene, progress: Callable[..., None] | None = None) -> Result:

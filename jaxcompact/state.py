@@ -18,7 +18,8 @@ class State(NamedTuple):
       None without friction.
     walls, wall_velocities, wall_forces: (6,) (see :mod:`jaxcompact.walls`).
     reference_positions: (N, 3) positions at the last neighbour-list build.
-    step: int scalar.  kinetic, elastic: energies after the last step.
+    step: int scalar.  kinetic, elastic: energies after the last step (kinetic includes
+    the walls and the spins; rotational is the spins' share).
     """
 
     positions: jnp.ndarray
@@ -35,6 +36,7 @@ class State(NamedTuple):
     step: jnp.ndarray
     kinetic: jnp.ndarray
     elastic: jnp.ndarray
+    rotational: jnp.ndarray
 
 
 class Params(NamedTuple):
@@ -48,10 +50,12 @@ class Params(NamedTuple):
     wall_mass: jnp.ndarray
     dt: jnp.ndarray
     stop_ratio: jnp.ndarray
+    rotation_in_stop: jnp.ndarray  # 1: the stop test counts spin energy (SPEC), 0: it does not
 
     @classmethod
     def from_scene(cls, scene, dtype) -> Params:
         red = scene.reduced()
         values = {k: red[k] for k in cls._fields if k in red}
         values["stop_ratio"] = scene.stop_ratio
+        values["rotation_in_stop"] = 1.0 if scene.stop_counts_rotation else 0.0
         return cls(**{k: jnp.asarray(v, dtype) for k, v in values.items()})

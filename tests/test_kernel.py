@@ -9,7 +9,7 @@ from jaxcompact.forces import pair_forces, wall_forces
 from jaxcompact.state import Params
 
 PARAMS = Params(*(jnp.asarray(v, jnp.float64)
-                  for v in (0.01, 1e-5, 0.25, 1.5, 0.4, 96.0, 0.05, 0.0)))
+                  for v in (0.01, 1e-5, 0.25, 1.5, 0.4, 96.0, 0.05, 0.0, 1.0)))
 
 
 def all_pairs(n):

@@ -71,7 +71,8 @@ def test_total_torque_of_a_pair_is_the_overlap_defect():
     n = sep / r
     spring = 0.01 * jnp.cross(n, jnp.array([0.0, 0.0, 1.0]))
     hist = jnp.stack([spring, -spring], axis=1)[:, None, :]  # (component, slot, particle)
-    params = Params(*(jnp.asarray(val) for val in (0.01, 0.0, 0.25, 1.5, 0.4, 96.0, 0.05, 0.0)))
+    params = Params(*(jnp.asarray(val) for val in (0.01, 0.0, 0.25, 1.5, 0.4, 96.0, 0.05, 0.0,
+                                                   1.0)))
     force, torque, new_hist, _ = pair_forces(x, v, w, idx, hist, params, Physics())
     total = jnp.sum(jnp.cross(x, force), axis=0) + jnp.sum(torque, axis=0)
     f_t = -1.5 * new_hist[:, 0, 0]

@@ -51,3 +51,25 @@ def test_series_and_final_measures_are_consistent(converged_run):
     profile = result.profile["void_ratio"]
     assert np.all(np.isfinite(profile[5:]))
     assert len(result.final["contacts"]) == round(result.scalars["Z"] * 60 / 2)
+
+
+def test_stationarity_rule_stops_earlier_near_the_converged_state(converged_run):
+    scene = converged_run.scene.replace(stop_rule="stationary", stationary_window=10000,
+                                        stationary_tol=1e-3)
+    result = Compaction(scene).run()
+    s, ref = result.scalars, converged_run.scalars
+    assert s["stop_reason"] == "stationary" and s["converged"]
+    assert s["steps"] < ref["steps"]
+    # over the last window e and Z moved by less than the tolerance
+    steps, e, z = (result.series[k] for k in ("step", "void_ratio", "Z"))
+    tail = steps >= steps[-1] - 10000
+    assert np.ptp(e[tail]) <= 1e-3 * np.mean(e[tail])
+    assert np.ptp(z[tail]) <= 1e-3 * np.mean(z[tail])
+    assert s["void_ratio"] == pytest.approx(ref["void_ratio"], rel=5e-3)
+
+
+def test_stop_test_without_rotation_is_met_no_later(converged_run):
+    scene = converged_run.scene.replace(stop_counts_rotation=False)
+    result = Compaction(scene).run()
+    assert result.scalars["stop_reason"] == "energy"
+    assert result.scalars["steps"] <= converged_run.scalars["steps"]
