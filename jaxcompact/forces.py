@@ -7,8 +7,10 @@ handful of neighbour slots.  Per-particle results are returned as (N, 3) like th
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 
 from .contact import (
@@ -18,6 +20,7 @@ from .contact import (
     contact_law,
     cross,
     dot,
+    norm,
     safe_rsqrt,
     scale,
 )
@@ -45,6 +48,20 @@ def _gather(columns, partner):
 def _per_particle(vec):
     """Sum a 3-tuple of (slot, N) arrays over the slots into (N, 3)."""
     return jnp.stack([jnp.sum(c, axis=0) for c in vec], axis=1)
+
+
+def _apply_law(gap, normal, v_rel, history, params, physics: Physics, adhesion: bool):
+    """The contact law on (slot, N) contacts, summed into per-particle force and torque."""
+    f_n, f_t, history, energy = contact_law(
+        gap, normal, v_rel, history, contact_params(params),
+        friction=physics.friction, adhesion=adhesion, damping=physics.damping,
+    )
+    force = scale(normal, -f_n)
+    torque = None
+    if physics.friction:
+        force = add(force, f_t)
+        torque = 0.5 * _per_particle(cross(normal, f_t))
+    return _per_particle(force), torque, f_n, history, jnp.sum(energy)
 
 
 def pair_geometry(positions, idx):
@@ -83,16 +100,28 @@ def pair_forces(positions, velocities, spins, idx, history, params, physics: Phy
         w_partner = _gather(w_cols, partner)
         spin_sum = tuple(w_cols[k][None, :] + w_partner[k] for k in range(3))
         v_rel = add(v_rel, scale(cross(spin_sum, normal), 0.5))
-    f_n, f_t, history, energy = contact_law(
-        gap, normal, v_rel, history, contact_params(params),
-        friction=physics.friction, adhesion=physics.adhesion, damping=physics.damping,
-    )
-    force = scale(normal, -f_n)
-    torque = None
+    force, torque, _, history, energy = _apply_law(gap, normal, v_rel, history, params,
+                                                   physics, physics.adhesion)
+    return force, torque, history, 0.5 * energy
+
+
+@functools.partial(jax.jit, static_argnums=3)
+def contact_normal_forces(state, idx, params, physics: Physics):
+    """Gap, normal force and |tangential force| of every neighbour slot, (M, N) each."""
+    gap, normal, partner, _ = pair_geometry(state.positions, idx)
+    v_cols, w_cols = state.velocities.T, state.spins.T
+    v_partner, w_partner = _gather(v_cols, partner), _gather(w_cols, partner)
+    v_rel = tuple(v_cols[k][None, :] - v_partner[k] for k in range(3))
+    spin_sum = tuple(w_cols[k][None, :] + w_partner[k] for k in range(3))
+    v_rel = add(v_rel, scale(cross(spin_sum, normal), 0.5))
+    f_n, _, _, _ = contact_law(gap, normal, v_rel, None, contact_params(params),
+                               friction=False, adhesion=physics.adhesion,
+                               damping=physics.damping)
     if physics.friction:
-        force = add(force, f_t)
-        torque = 0.5 * _per_particle(cross(normal, f_t))
-    return _per_particle(force), torque, history, 0.5 * jnp.sum(energy)
+        f_t = params.kt * norm(state.history)
+    else:
+        f_t = jnp.zeros_like(f_n)
+    return gap, f_n, f_t
 
 
 def wall_forces(positions, velocities, spins, walls, wall_velocities, wall_history, params,
@@ -116,17 +145,9 @@ def wall_forces(positions, velocities, spins, walls, wall_velocities, wall_histo
     if physics.friction:
         w_cols = spins.T
         v_rel = add(v_rel, scale(cross(tuple(w[None, :] for w in w_cols), normal), 0.5))
-    f_n, f_t, wall_history, energy = contact_law(
-        gap, normal, v_rel, wall_history, contact_params(params),
-        friction=physics.friction, adhesion=physics.wall_adhesion, damping=physics.damping,
-    )
-    force = scale(normal, -f_n)
-    torque = None
-    if physics.friction:
-        force = add(force, f_t)
-        torque = 0.5 * _per_particle(cross(normal, f_t))
-    on_walls = forces_on_walls(f_n.T, near_hi.T)
-    return _per_particle(force), torque, on_walls, wall_history, jnp.sum(energy)
+    force, torque, f_n, wall_history, energy = _apply_law(
+        gap, normal, v_rel, wall_history, params, physics, physics.wall_adhesion)
+    return force, torque, forces_on_walls(f_n.T, near_hi.T), wall_history, energy
 
 
 def total_forces(positions, velocities, spins, walls, wall_velocities, idx, history,

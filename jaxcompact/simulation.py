@@ -216,35 +216,20 @@ class Compaction:
 
     # --- diagnostics -----------------------------------------------------------------------
     def pair_contacts(self) -> dict[str, np.ndarray]:
-        """Particle-particle contacts, each once (i < j), reduced units."""
-        from .forces import pair_geometry
+        """Particle-particle contacts, each once (i < j), reduced units.
 
-        state = self.state
-        idx = self.neighbors.idx
-        gap, normal, partner, valid = pair_geometry(state.positions, idx)
-        gap = np.asarray(gap).T  # (N, M) like idx
-        idx_np = np.asarray(idx)
-        n = idx_np.shape[0]
-        rows = np.repeat(np.arange(n)[:, None], idx_np.shape[1], axis=1)
-        touching = (gap < 0) & np.asarray(valid).T & (rows < idx_np)
-        i, j = rows[touching], idx_np[touching]
-        normal = np.transpose(np.asarray(normal), (2, 1, 0))[touching]
-        v = np.asarray(state.velocities)
-        w = np.asarray(state.spins)
-        v_rel = v[i] - v[j] + 0.5 * np.cross(w[i] + w[j], normal)
-        p = {k: float(val) for k, val in self.params._asdict().items()}
-        f_elastic = -gap[touching]
-        f_n = f_elastic.copy()
-        if self.physics.damping:
-            f_n += 2.0 * p["alpha_n"] * np.sum(v_rel * normal, axis=-1)
-        if self.physics.adhesion:
-            f_n -= p["fc"]
-        if self.physics.friction:
-            springs = np.transpose(np.asarray(state.history), (2, 1, 0))[touching]
-            f_t = p["kt"] * np.linalg.norm(springs, axis=-1)
-        else:
-            f_t = np.zeros_like(f_n)
-        return {"i": i, "j": j, "f_n": f_n, "f_t": f_t, "gap": gap[touching]}
+        f_n is the contact law evaluated with the current (full-step) velocities; |f_t| is
+        k_t times the stored spring, i.e. the tangential force of the last step.
+        """
+        from .forces import contact_normal_forces
+
+        gap, f_n, f_t = (np.asarray(a).T for a in contact_normal_forces(
+            self.state, self.neighbors.idx, self.params, self.physics))
+        idx = np.asarray(self.neighbors.idx)
+        rows = np.repeat(np.arange(idx.shape[0])[:, None], idx.shape[1], axis=1)
+        touching = (gap < 0) & (rows < idx)  # padding (idx = N) is never > a row
+        return {"i": rows[touching], "j": idx[touching], "f_n": f_n[touching],
+                "f_t": f_t[touching], "gap": gap[touching]}
 
     def wall_contact_count(self) -> int:
         from .walls import nearest_walls
