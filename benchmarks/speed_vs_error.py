@@ -56,7 +56,7 @@ def trajectory(scene: Scene, every: int):
 
 
 def first(samples, rule):
-    for k, s in enumerate(samples):
+    for k in range(len(samples)):
         if rule(samples[: k + 1]):
             return k
     return None

@@ -21,7 +21,7 @@ from .contact import Physics
 from .forces import total_forces
 from .neighbors import remap_history
 from .state import Params, State
-from .walls import pressure_forces
+from .walls import near_wall_slots, pressure_forces
 
 #: Moment of inertia of a sphere, m d^2 / 10, in reduced units.
 INERTIA = 0.1
@@ -45,7 +45,7 @@ def compute_forces(state: State, idx, params: Params, physics: Physics) -> State
     """Forces at the current positions and velocities, stored into the state."""
     result = total_forces(state.positions, state.velocities, state.spins, state.walls,
                           state.wall_velocities, idx, state.history, state.wall_history,
-                          params, physics)
+                          state.wall_slots, params, physics)
     wall_forces = result.wall_contact_forces
     if physics.moving_walls:
         wall_forces = wall_forces + pressure_forces(state.walls, params.pressure)
@@ -94,12 +94,19 @@ def blown_up(state: State):
     return ~(jnp.isfinite(state.kinetic) & jnp.isfinite(state.elastic))
 
 
-def next_drift_exceeds(state: State, params: Params, half_skin):
-    """Would the next drift put any particle more than skin/2 from its list position?"""
+def next_drift_exceeds(state: State, params: Params, physics: Physics, half_skin):
+    """Would the next drift put any particle, or any wall, more than skin/2 from where it
+    was at the last list build?  (Then a pair or a particle-wall contact could be missed.)"""
     half = 0.5 * params.dt
     drift = params.dt * (state.velocities + half * state.forces)
     moved = state.positions + drift - state.reference_positions
-    return jnp.max(jnp.sum(moved**2, axis=-1)) > half_skin**2
+    exceeds = jnp.max(jnp.sum(moved**2, axis=-1)) > half_skin**2
+    if physics.moving_walls:
+        wall_drift = params.dt * (state.wall_velocities
+                                  + (half / params.wall_mass) * state.wall_forces)
+        wall_moved = state.walls + wall_drift - state.reference_walls
+        exceeds = exceeds | (jnp.max(jnp.abs(wall_moved)) > half_skin)
+    return exceeds
 
 
 class ChunkInfo(NamedTuple):
@@ -125,7 +132,7 @@ def make_advance(physics: Physics, skin: float):
             return (s.step < limit) & ~converged(s, params) & ~blown_up(s)
 
         def inner_cond(s):
-            return running(s) & ~next_drift_exceeds(s, params, half_skin)
+            return running(s) & ~next_drift_exceeds(s, params, physics, half_skin)
 
         def outer_cond(carry):
             s, _, overflow, _, idle = carry
@@ -138,13 +145,16 @@ def make_advance(physics: Physics, skin: float):
             # No step right after a rebuild means a single drift exceeds skin/2.
             idle = jnp.where(s.step == before, idle + 1, 0)
             fresh = nbrs.update(s.positions)
-            overflow = fresh.did_buffer_overflow.astype(bool)
+            slots, near = near_wall_slots(s.positions, s.walls, skin, s.wall_slots.shape[0])
+            overflow = fresh.did_buffer_overflow.astype(bool) | (near > slots.shape[0])
             history = remap_history(nbrs.idx, fresh.idx, s.history)
-            kept = jax.tree_util.tree_map(lambda old, new: jnp.where(overflow, old, new),
-                                          (nbrs, s.history, s.reference_positions),
-                                          (fresh, history, s.positions))
-            nbrs, history, reference = kept
-            s = s._replace(history=history, reference_positions=reference)
+            kept = jax.tree_util.tree_map(
+                lambda old, new: jnp.where(overflow, old, new),
+                (nbrs, s.history, s.reference_positions, s.wall_slots, s.reference_walls),
+                (fresh, history, s.positions, slots, s.walls))
+            nbrs, history, reference, slots, reference_walls = kept
+            s = s._replace(history=history, reference_positions=reference, wall_slots=slots,
+                           reference_walls=reference_walls)
             return s, nbrs, overflow, rebuilds + 1, idle
 
         init = (state, neighbors, jnp.asarray(False), jnp.asarray(0, jnp.int32),

@@ -21,6 +21,8 @@ from .scene import Scene, SceneError
 
 #: Minimum growth factor of the neighbour capacity on reallocation.
 GROWTH = 1.25
+#: Widest neighbour skin (in d) the run may widen to before it gives up.
+MAX_SKIN = 1.6
 
 
 class TooFast(RuntimeError):
@@ -145,8 +147,11 @@ class Compaction:
             if np.shape(config[key]) != (n, 3):
                 raise ValueError(f"configuration '{key}' must have shape ({n}, 3)")
         self.box0 = np.asarray(config["box"], np.float64)
-        self.neighbor_fns = make_neighbor_fns(self.box0, scene.skin, capacity_multiplier)
-        self.advance = make_advance(self.physics, scene.skin)
+        self.skin = scene.skin
+        self.capacity_multiplier = capacity_multiplier
+        self.neighbor_fns = make_neighbor_fns(self.box0, self.skin, capacity_multiplier)
+        self.advance = make_advance(self.physics, self.skin)
+        self.skin_increases = 0
         self._forces, self._kinetic = make_helpers(self.physics)
         self._empty_history = empty_history
         dt = self.dtype
@@ -163,7 +168,8 @@ class Compaction:
             history=empty_history(self.neighbors.idx, dt) if friction else None,
             wall_history=jnp.zeros((3, 3, positions.shape[0]), dt) if friction else None,
             walls=walls, wall_velocities=jnp.zeros(6, dt), wall_forces=jnp.zeros(6, dt),
-            reference_positions=positions, step=jnp.asarray(0, jnp.int64),
+            reference_positions=positions, wall_slots=self._wall_slots(positions, walls),
+            reference_walls=walls, step=jnp.asarray(0, jnp.int64),
             kinetic=jnp.asarray(0.0, dt), elastic=jnp.asarray(0.0, dt),
             rotational=jnp.asarray(0.0, dt),
         )
@@ -181,17 +187,56 @@ class Compaction:
             raise RuntimeError("neighbour list allocation overflowed")
         return nbrs
 
+    def _widen_skin(self) -> None:
+        """Double the skin when a particle outruns skin/2 in one step (violent scenes such
+        as sigma_c/sigma_e ~ 1); past MAX_SKIN the run fails rather than miss contacts."""
+        from .integrate import make_advance
+        from .neighbors import make_neighbor_fns, remap_history
+
+        if self.skin >= MAX_SKIN:
+            raise TooFast(
+                f"at step {int(self.state.step)} a particle moves more than skin/2 = "
+                f"{self.skin / 2:g} d in one step even with the widest skin: lower 'dt_factor'")
+        self.skin = min(2.0 * self.skin, MAX_SKIN)
+        self.neighbor_fns = make_neighbor_fns(self.box0, self.skin, self.capacity_multiplier)
+        self.advance = make_advance(self.physics, self.skin)
+        old, state = self.neighbors, self.state
+        self.neighbors = self._allocate(state.positions)
+        history = remap_history(old.idx, self.neighbors.idx, state.history)
+        self.state = state._replace(history=history, reference_positions=state.positions,
+                                    wall_slots=self._wall_slots(state.positions, state.walls),
+                                    reference_walls=state.walls)
+        self.skin_increases += 1
+        print(f"notice: step {int(state.step)}: a particle moved more than half the skin in "
+              f"one step; skin widened to {self.skin:g} d", file=sys.stderr)
+
+    def _wall_slots(self, positions, walls, at_least: int = 0):
+        from .walls import near_wall_slots
+
+        n = positions.shape[0]
+        _, count = near_wall_slots(positions, walls, self.skin, 1)
+        capacity = min(n, max(math.ceil(GROWTH * int(count)) + 16, at_least))
+        slots, _ = near_wall_slots(positions, walls, self.skin, capacity)
+        return slots
+
     def reallocate(self) -> None:
-        """A fresh, larger list at the current positions; springs follow their partners."""
+        """Fresh, larger neighbour and near-wall lists at the current positions; springs
+        follow their partners."""
         from .neighbors import remap_history
 
         old = self.neighbors
-        # Grow by at least a quarter: every new capacity is a recompilation.
-        grown = max(math.ceil(GROWTH * old.idx.shape[1]), old.idx.shape[1] + 4)
-        self.neighbors = self._allocate(self.state.positions, at_least=grown)
-        history = remap_history(old.idx, self.neighbors.idx, self.state.history)
-        self.state = self.state._replace(history=history,
-                                         reference_positions=self.state.positions)
+        state = self.state
+        fresh = old.update(state.positions)
+        if fresh.did_buffer_overflow:
+            # Grow by at least a quarter: every new capacity is a recompilation.
+            grown = max(math.ceil(GROWTH * old.idx.shape[1]), old.idx.shape[1] + 4)
+            fresh = self._allocate(state.positions, at_least=grown)
+        self.neighbors = fresh
+        history = remap_history(old.idx, self.neighbors.idx, state.history)
+        slots = self._wall_slots(state.positions, state.walls,
+                                 at_least=state.wall_slots.shape[0])
+        self.state = state._replace(history=history, reference_positions=state.positions,
+                                    wall_slots=slots, reference_walls=state.walls)
         self.reallocations += 1
 
     def advance_steps(self, n_steps: int) -> None:
@@ -206,9 +251,8 @@ class Compaction:
             self.state, self.neighbors = state, nbrs
             self.rebuilds += int(info.rebuilds)
             if bool(info.too_fast):
-                raise TooFast(
-                    f"at step {int(self.state.step)} a particle moves more than skin/2 = "
-                    f"{self.scene.skin / 2:g} d in one step: raise 'skin' or lower 'dt_factor'")
+                self._widen_skin()
+                continue
             if bool(info.overflow):
                 self.reallocate()
                 continue
@@ -341,6 +385,7 @@ class Compaction:
             "neighbor_rebuilds": self.rebuilds,
             "neighbor_reallocations": self.reallocations,
             "neighbor_capacity": int(self.neighbors.idx.shape[1]),
+            "final_skin": self.skin,
         }
         series = {
             "step": np.array([s["step"] for s in samples], np.int64),

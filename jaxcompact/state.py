@@ -18,6 +18,8 @@ class State(NamedTuple):
       None without friction.
     walls, wall_velocities, wall_forces: (6,) (see :mod:`jaxcompact.walls`).
     reference_positions: (N, 3) positions at the last neighbour-list build.
+    wall_slots: (K,) particles within skin of a wall at the last build, padded with N.
+    reference_walls: (6,) wall positions at the last build.
     step: int scalar.  kinetic, elastic: energies after the last step (kinetic includes
     the walls and the spins; rotational is the spins' share).
     """
@@ -33,6 +35,8 @@ class State(NamedTuple):
     wall_velocities: jnp.ndarray
     wall_forces: jnp.ndarray
     reference_positions: jnp.ndarray
+    wall_slots: jnp.ndarray
+    reference_walls: jnp.ndarray
     step: jnp.ndarray
     kinetic: jnp.ndarray
     elastic: jnp.ndarray

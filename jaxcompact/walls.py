@@ -34,6 +34,16 @@ def nearest_walls(positions, walls):
     return jnp.where(near_hi, gap_hi, gap_lo), near_hi
 
 
+def near_wall_slots(positions, walls, reach, capacity: int):
+    """Indices (capacity,) of the particles within ``reach`` of any wall, padded with N, and
+    how many there are (more than ``capacity`` means the slots overflowed)."""
+    gap, _ = nearest_walls(positions, walls)
+    near = jnp.min(gap, axis=1) < reach
+    n = positions.shape[0]
+    slots = jnp.nonzero(near, size=capacity, fill_value=n)[0].astype(jnp.int32)
+    return slots, jnp.sum(near)
+
+
 def forces_on_walls(normal_forces, near_hi):
     """(6,) force along +e_a on each wall from the (N, 3) nearest-wall normal forces."""
     on_lo = -jnp.sum(jnp.where(near_hi, 0.0, normal_forces), axis=0)

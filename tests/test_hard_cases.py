@@ -47,3 +47,14 @@ def test_corner_runs_stay_finite_and_sane(keys):
     assert np.all(pos > -margin) and np.all(pos < box + margin)
     # soft scenes are warned about, the others are not
     assert any("range of validity" in w for w in scene.warnings()) is soft
+
+
+def test_violent_soft_scene_widens_the_skin_instead_of_missing_contacts():
+    """At sigma_c/sigma_e = 0.8 adhesion snaps particles together faster than skin/2 per
+    step; the run widens the skin (and says so) rather than fail or miss a contact."""
+    scene, result = run(dict(sigma_c_mpa=400.0, sigma_e_mpa=500.0, pressure_mpa=0.01,
+                             skin=0.05))
+    s = result.scalars
+    assert s["status"] == "done", s["failure"]
+    assert s["final_skin"] > scene.skin
+    assert s["void_ratio"] < 0.8 * scene.initial_void_ratio  # it collapsed

@@ -107,7 +107,8 @@ def test_each_wall_pushes_its_particle_inward_and_is_pushed_outward():
                    [3.5 + depth, 2, 2], [2, 3.5 + depth, 2], [2, 2, 3.5 + depth]])
     zeros = jnp.zeros_like(x)
     physics = Physics(friction=False, adhesion=False, wall_adhesion=False, damping=False)
-    f, _, on_walls, _, energy = wall_forces(x, zeros, zeros, walls, jnp.zeros(6), None,
+    slots = jnp.array([5, 0, 1, 2, 3, 4, 6, 6], jnp.int32)  # any order, padded with N
+    f, _, on_walls, _, energy = wall_forces(x, zeros, zeros, walls, jnp.zeros(6), None, slots,
                                             PARAMS, physics)
     expected = depth * np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [-1, 0, 0], [0, -1, 0],
                                  [0, 0, -1]])

@@ -22,10 +22,12 @@ def squeezed_gas(skin, capacity_multiplier=1.25):
 
 
 def all_pairs_reference(sim, steps):
-    """The same system integrated with every pair in every row and no rebuild at all."""
+    """The same system integrated with every pair in every row, every particle tested
+    against the walls, and no rebuild at all."""
     n = sim.scene.n_particles
     idx = jnp.asarray(np.array([[j for j in range(n) if j != i] for i in range(n)]))
-    state = sim.state._replace(history=jnp.zeros((3, n - 1, n)))
+    state = sim.state._replace(history=jnp.zeros((3, n - 1, n)),
+                               wall_slots=jnp.arange(n, dtype=jnp.int32))
     state = compute_forces(state, idx, sim.params, sim.physics)
 
     @jax.jit
@@ -41,6 +43,8 @@ def test_rebuilding_list_matches_all_pairs_reference():
     reference = all_pairs_reference(sim, steps)
     sim.advance_steps(steps)
     assert sim.rebuilds > 50  # the small skin forces a rebuild every few dozen steps
+    assert sim.state.wall_slots.shape[0] < sim.scene.n_particles  # walls see a subset
+    assert sim.wall_contact_count() > 0
     assert len(sim.pair_contacts()["i"]) > 20
     assert np.allclose(sim.state.positions, reference.positions, rtol=0, atol=1e-10)
     assert np.allclose(sim.state.spins, reference.spins, rtol=0, atol=1e-9)
@@ -58,12 +62,21 @@ def test_rebuilding_list_matches_all_pairs_reference():
 
 
 def test_overflow_is_recovered_without_changing_the_result():
+    from jaxcompact.walls import near_wall_slots
+
     tight = squeezed_gas(skin=0.3, capacity_multiplier=1.0)
     ample = squeezed_gas(skin=0.3, capacity_multiplier=3.0)
+    # near-wall slots with no room to spare vs. every particle
+    s = tight.state
+    _, count = near_wall_slots(s.positions, s.walls, 0.3, 1)
+    slots, _ = near_wall_slots(s.positions, s.walls, 0.3, int(count))
+    tight.state = s._replace(wall_slots=slots)
+    ample.state = ample.state._replace(wall_slots=jnp.arange(64, dtype=jnp.int32))
     for sim in (tight, ample):
         sim.advance_steps(4000)
     assert tight.reallocations >= 1 and ample.reallocations == 0
     assert tight.neighbors.idx.shape[1] < ample.neighbors.idx.shape[1]
+    assert tight.state.wall_slots.shape[0] > int(count)
     assert np.allclose(tight.state.positions, ample.state.positions, rtol=0, atol=1e-11)
     assert np.allclose(tight.state.velocities, ample.state.velocities, rtol=0, atol=1e-11)
 
