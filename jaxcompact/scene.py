@@ -70,8 +70,9 @@ KEYS: dict[str, tuple[type | tuple[type, ...], Any, str]] = {
                   "time step as a fraction of the binary contact time, (0, 0.2]"),
     "stop_ratio": ((int, float), 2.0e-7, "stop when KE/E_el falls below this (0: run max_steps)"),
     "stop_counts_rotation": (bool, True, "whether KE in the stop test includes spin energy"),
-    "stop_rule": (str, "energy", '"energy" (KE/E_el test only) or "stationary" (also stop once '
-                  "e and Z stay within stationary_tol over stationary_window steps)"),
+    "stop_rule": (str, "stationary", '"energy" (the KE/E_el test alone) or "stationary" (also '
+                  "stop once e and Z stay within stationary_tol over stationary_window "
+                  "steps); stop_ratio = 0 disables both"),
     "stationary_window": (int, 20000, "steps over which e and Z must be stationary (>= 1)"),
     "stationary_tol": ((int, float), 1.0e-3,
                        "relative range of e and Z allowed over the window, (0, 0.1]"),

@@ -319,7 +319,7 @@ class Compaction:
             if self.converged():
                 reason = "energy"
                 break
-            if scene.stop_rule == "stationary" and stationary(
+            if scene.stop_rule == "stationary" and scene.stop_ratio > 0 and stationary(
                     samples, scene.stationary_window, scene.stationary_tol):
                 reason = "stationary"
                 break

@@ -38,6 +38,10 @@ BAD = [
     ("dtype", "float16", '"float32" or "float64"'),
     ("skin", 0.0, "(0, 2]"),
     ("series_every", 0, ">= 1"),
+    ("stop_rule", "never", '"energy" or "stationary"'),
+    ("stationary_window", 0, ">= 1"),
+    ("stationary_tol", 0.5, "(0, 0.1]"),
+    ("stop_counts_rotation", "yes", "true or false"),
     ("colour", "red", "unknown key"),
 ]
 

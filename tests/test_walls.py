@@ -11,7 +11,7 @@ from jaxcompact.simulation import Compaction
 def converged_run():
     scene = Scene.from_dict(dict(n_particles=60, sigma_c_mpa=0.01, pressure_mpa=1.0,
                                  sigma_e_mpa=500.0, seed=1, max_steps=300_000,
-                                 series_every=5000))
+                                 series_every=5000, stop_rule="energy"))
     return Compaction(scene).run()
 
 
@@ -51,6 +51,14 @@ def test_series_and_final_measures_are_consistent(converged_run):
     profile = result.profile["void_ratio"]
     assert np.all(np.isfinite(profile[5:]))
     assert len(result.final["contacts"]) == round(result.scalars["Z"] * 60 / 2)
+
+
+def test_stop_ratio_zero_runs_exactly_max_steps_whatever_the_rule(converged_run):
+    scene = converged_run.scene.replace(stop_rule="stationary", stop_ratio=0.0,
+                                        stationary_window=1000, max_steps=4000,
+                                        series_every=500)
+    result = Compaction(scene).run()
+    assert result.scalars["steps"] == 4000 and result.scalars["stop_reason"] == "max_steps"
 
 
 def test_stationarity_rule_stops_earlier_near_the_converged_state(converged_run):
