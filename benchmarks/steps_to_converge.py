@@ -27,11 +27,16 @@ def main() -> None:
     parser.add_argument("--max-steps", type=int, default=400_000)
     parser.add_argument("--stop-rule", default="energy")
     parser.add_argument("--dtype", default="float64")
+    parser.add_argument("--points", default="all", choices=["all", "soft"],
+                        help="soft: only the sigma_c/sigma_e = 0.8 corners")
     args = parser.parse_args()
+    points = CENTRE + CORNERS
+    if args.points == "soft":
+        points = [pt for pt in points if pt[0] / pt[2] > 0.05]
     print(f"{'N':>5} {'sigma_c':>8} {'p':>5} {'sigma_e':>8} {'eta*':>9} {'steps':>8} "
           f"{'wall s':>7} {'steps/s':>8} {'stop':>10} {'e':>7} {'Z':>6} {'KE/E_el':>9}")
     for n in args.sizes:
-        for sigma_c, p, sigma_e in CENTRE + CORNERS:
+        for sigma_c, p, sigma_e in points:
             scene = Scene.from_dict(dict(
                 n_particles=n, sigma_c_mpa=sigma_c, pressure_mpa=p, sigma_e_mpa=sigma_e,
                 seed=1, max_steps=args.max_steps, series_every=5000, dtype=args.dtype,

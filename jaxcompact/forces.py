@@ -127,34 +127,38 @@ def contact_normal_forces(state, idx, params, physics: Physics):
 def wall_forces(positions, velocities, spins, walls, wall_velocities, wall_history, slots,
                 params, physics: Physics):
     """Forces from the walls on the particles listed in ``slots`` (those within reach of a
-    wall at the last rebuild, padded with N); each has one contact per axis, with the
-    nearer wall.  ``wall_history`` (3, 3, N) is stored per particle.
+    wall at the last rebuild, padded with N; None: every particle); each has one contact
+    per axis, with the nearer wall.  ``wall_history`` (3, 3, N) is stored per particle.
 
     Returns forces (N, 3), torques or None, the (6,) normal force on each wall along +e_a,
     the new wall history (3, 3, N) and the elastic energy.
     """
-    n = positions.shape[0]
-    valid = slots < n
-    member = jnp.where(valid, slots, 0)
-    gap, near_hi = nearest_walls(positions[member], walls)
-    gap = jnp.where(valid[:, None], gap, 1.0)
+    if slots is None:  # every particle (cheaper than a list when most touch a wall)
+        x, v, w, history = positions, velocities, spins, wall_history
+        gap, near_hi = nearest_walls(x, walls)
+    else:
+        valid = slots < positions.shape[0]
+        member = jnp.where(valid, slots, 0)
+        x, v, w = positions[member], velocities[member], spins[member]
+        history = wall_history[:, :, member] if physics.friction else None
+        gap, near_hi = nearest_walls(x, walls)
+        gap = jnp.where(valid[:, None], gap, 1.0)
     gap, near_hi = gap.T, near_hi.T  # (axis, K)
     sign = jnp.where(near_hi, 1.0, -1.0).astype(positions.dtype)  # normal along its axis
     eye = jnp.eye(3, dtype=positions.dtype)
     # component c of the normal of the contact on axis a: eye[c, a] * sign[a]
     normal = tuple(eye[c][:, None] * sign for c in range(3))
-    v_cols = velocities[member].T
+    v_cols = v.T
     v_rel = tuple(jnp.broadcast_to(v_cols[c][None, :], gap.shape) for c in range(3))
     if physics.moving_walls:
         wall_speed = jnp.where(near_hi, wall_velocities[3:, None], wall_velocities[:3, None])
         v_rel = tuple(v_rel[c] - eye[c][:, None] * wall_speed for c in range(3))
-    history = None
     if physics.friction:
-        w_cols = spins[member].T
-        v_rel = add(v_rel, scale(cross(tuple(w[None, :] for w in w_cols), normal), 0.5))
-        history = wall_history[:, :, member]
+        v_rel = add(v_rel, scale(cross(tuple(c[None, :] for c in w.T), normal), 0.5))
     force, torque, f_n, history, energy = _apply_law(
         gap, normal, v_rel, history, params, physics, physics.wall_adhesion)
+    if slots is None:
+        return force, torque, forces_on_walls(f_n.T, near_hi.T), history, energy
     # Padding slots (index N) are dropped: every real particle appears once.
     force = jnp.zeros_like(positions).at[slots].add(force, mode="drop")
     if physics.friction:

@@ -145,8 +145,12 @@ def make_advance(physics: Physics, skin: float):
             # No step right after a rebuild means a single drift exceeds skin/2.
             idle = jnp.where(s.step == before, idle + 1, 0)
             fresh = nbrs.update(s.positions)
-            slots, near = near_wall_slots(s.positions, s.walls, skin, s.wall_slots.shape[0])
-            overflow = fresh.did_buffer_overflow.astype(bool) | (near > slots.shape[0])
+            overflow = fresh.did_buffer_overflow.astype(bool)
+            slots = None
+            if s.wall_slots is not None:
+                slots, near = near_wall_slots(s.positions, s.walls, skin,
+                                              s.wall_slots.shape[0])
+                overflow = overflow | (near > slots.shape[0])
             history = remap_history(nbrs.idx, fresh.idx, s.history)
             kept = jax.tree_util.tree_map(
                 lambda old, new: jnp.where(overflow, old, new),

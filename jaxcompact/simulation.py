@@ -21,6 +21,8 @@ from .scene import Scene, SceneError
 
 #: Minimum growth factor of the neighbour capacity on reallocation.
 GROWTH = 1.25
+#: Use a near-wall list only while it holds less than this fraction of the particles.
+WALL_LIST_LIMIT = 0.4
 #: Widest neighbour skin (in d) the run may widen to before it gives up.
 MAX_SKIN = 1.6
 
@@ -211,11 +213,16 @@ class Compaction:
               f"one step; skin widened to {self.skin:g} d", file=sys.stderr)
 
     def _wall_slots(self, positions, walls, at_least: int = 0):
+        """Near-wall list, or None while a list would hold most particles anyway: its gather
+        and scatter then cost more than testing everyone (measured: +25 % per step at
+        N = 2000 with half the particles listed, -12 % at N = 17 657 with a quarter)."""
         from .walls import near_wall_slots
 
         n = positions.shape[0]
         _, count = near_wall_slots(positions, walls, self.skin, 1)
-        capacity = min(n, max(math.ceil(GROWTH * int(count)) + 16, at_least))
+        capacity = max(math.ceil(GROWTH * int(count)) + 16, at_least)
+        if capacity > WALL_LIST_LIMIT * n:
+            return None
         slots, _ = near_wall_slots(positions, walls, self.skin, capacity)
         return slots
 
@@ -233,8 +240,10 @@ class Compaction:
             fresh = self._allocate(state.positions, at_least=grown)
         self.neighbors = fresh
         history = remap_history(old.idx, self.neighbors.idx, state.history)
-        slots = self._wall_slots(state.positions, state.walls,
-                                 at_least=state.wall_slots.shape[0])
+        slots = None
+        if state.wall_slots is not None:
+            slots = self._wall_slots(state.positions, state.walls,
+                                     at_least=state.wall_slots.shape[0])
         self.state = state._replace(history=history, reference_positions=state.positions,
                                     wall_slots=slots, reference_walls=state.walls)
         self.reallocations += 1

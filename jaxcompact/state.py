@@ -18,7 +18,8 @@ class State(NamedTuple):
       None without friction.
     walls, wall_velocities, wall_forces: (6,) (see :mod:`jaxcompact.walls`).
     reference_positions: (N, 3) positions at the last neighbour-list build.
-    wall_slots: (K,) particles within skin of a wall at the last build, padded with N.
+    wall_slots: (K,) particles within skin of a wall at the last build, padded with N, or
+      None when every particle is tested against the walls (small systems).
     reference_walls: (6,) wall positions at the last build.
     step: int scalar.  kinetic, elastic: energies after the last step (kinetic includes
     the walls and the spins; rotational is the spins' share).

@@ -37,13 +37,23 @@ def all_pairs_reference(sim, steps):
     return run(state)
 
 
+def near_wall_list(sim, spare):
+    from jaxcompact.walls import near_wall_slots
+
+    s = sim.state
+    _, count = near_wall_slots(s.positions, s.walls, sim.skin, 1)
+    slots, _ = near_wall_slots(s.positions, s.walls, sim.skin, int(count) + spare)
+    sim.state = s._replace(wall_slots=slots)
+    return int(count)
+
+
 def test_rebuilding_list_matches_all_pairs_reference():
     sim = squeezed_gas(skin=0.1)
+    near_wall_list(sim, spare=8)  # small systems test every particle; force the list here
     steps = 3000
     reference = all_pairs_reference(sim, steps)
     sim.advance_steps(steps)
     assert sim.rebuilds > 50  # the small skin forces a rebuild every few dozen steps
-    assert sim.state.wall_slots.shape[0] < sim.scene.n_particles  # walls see a subset
     assert sim.wall_contact_count() > 0
     assert len(sim.pair_contacts()["i"]) > 20
     assert np.allclose(sim.state.positions, reference.positions, rtol=0, atol=1e-10)
@@ -62,21 +72,17 @@ def test_rebuilding_list_matches_all_pairs_reference():
 
 
 def test_overflow_is_recovered_without_changing_the_result():
-    from jaxcompact.walls import near_wall_slots
-
     tight = squeezed_gas(skin=0.3, capacity_multiplier=1.0)
     ample = squeezed_gas(skin=0.3, capacity_multiplier=3.0)
     # near-wall slots with no room to spare vs. every particle
-    s = tight.state
-    _, count = near_wall_slots(s.positions, s.walls, 0.3, 1)
-    slots, _ = near_wall_slots(s.positions, s.walls, 0.3, int(count))
-    tight.state = s._replace(wall_slots=slots)
-    ample.state = ample.state._replace(wall_slots=jnp.arange(64, dtype=jnp.int32))
+    count = near_wall_list(tight, spare=0)
+    ample.state = ample.state._replace(wall_slots=None)
     for sim in (tight, ample):
         sim.advance_steps(4000)
     assert tight.reallocations >= 1 and ample.reallocations == 0
     assert tight.neighbors.idx.shape[1] < ample.neighbors.idx.shape[1]
-    assert tight.state.wall_slots.shape[0] > int(count)
+    slots = tight.state.wall_slots  # grown, or replaced by every particle
+    assert slots is None or slots.shape[0] > count
     assert np.allclose(tight.state.positions, ample.state.positions, rtol=0, atol=1e-11)
     assert np.allclose(tight.state.velocities, ample.state.velocities, rtol=0, atol=1e-11)
 
