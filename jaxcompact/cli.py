@@ -47,7 +47,7 @@ def cmd_run(args) -> int:
     save_results(out, [result])
     s = result.scalars
     print(f"status      {s['status']}{'  (' + s['failure'] + ')' if s['failure'] else ''}")
-    print(f"converged   {s['converged']}  after {s['steps']} steps "
+    print(f"converged   {s['converged']} ({s['stop_reason']})  after {s['steps']} steps "
           f"({s['sim_time']:.4g} s simulated, {s['wall_time_s']:.1f} s wall)")
     print(f"void ratio  {s['void_ratio']:.5f}   packing fraction {s['packing_fraction']:.5f}")
     print(f"Z = {s['Z']:.4f}   Z+ = {s['Z_plus']:.4f}   Z- = {s['Z_minus']:.4f}   "
