@@ -84,6 +84,19 @@ def pair_geometry(positions, idx):
     return gap, normal, partner, valid
 
 
+def _pair_relative_velocity(velocities, spins, partner, normal, spinning: bool):
+    """Velocity of i's contact point relative to its partner's, 3-tuple of (M, N)."""
+    v_cols = velocities.T
+    v_partner = _gather(v_cols, partner)
+    v_rel = tuple(v_cols[k][None, :] - v_partner[k] for k in range(3))
+    if spinning:
+        w_cols = spins.T
+        w_partner = _gather(w_cols, partner)
+        spin_sum = tuple(w_cols[k][None, :] + w_partner[k] for k in range(3))
+        v_rel = add(v_rel, scale(cross(spin_sum, normal), 0.5))
+    return v_rel
+
+
 def pair_forces(positions, velocities, spins, idx, history, params, physics: Physics):
     """Forces from the particle-particle contacts listed in the Dense neighbour ``idx``.
 
@@ -92,14 +105,7 @@ def pair_forces(positions, velocities, spins, idx, history, params, physics: Phy
     Returns forces (N, 3), torques (N, 3) or None, the new history (3, M, N), energy.
     """
     gap, normal, partner, _ = pair_geometry(positions, idx)
-    v_cols = velocities.T
-    v_partner = _gather(v_cols, partner)
-    v_rel = tuple(v_cols[k][None, :] - v_partner[k] for k in range(3))
-    if physics.friction:
-        w_cols = spins.T
-        w_partner = _gather(w_cols, partner)
-        spin_sum = tuple(w_cols[k][None, :] + w_partner[k] for k in range(3))
-        v_rel = add(v_rel, scale(cross(spin_sum, normal), 0.5))
+    v_rel = _pair_relative_velocity(velocities, spins, partner, normal, physics.friction)
     force, torque, _, history, energy = _apply_law(gap, normal, v_rel, history, params,
                                                    physics, physics.adhesion)
     return force, torque, history, 0.5 * energy
@@ -109,11 +115,8 @@ def pair_forces(positions, velocities, spins, idx, history, params, physics: Phy
 def contact_normal_forces(state, idx, params, physics: Physics):
     """Gap, normal force and |tangential force| of every neighbour slot, (M, N) each."""
     gap, normal, partner, _ = pair_geometry(state.positions, idx)
-    v_cols, w_cols = state.velocities.T, state.spins.T
-    v_partner, w_partner = _gather(v_cols, partner), _gather(w_cols, partner)
-    v_rel = tuple(v_cols[k][None, :] - v_partner[k] for k in range(3))
-    spin_sum = tuple(w_cols[k][None, :] + w_partner[k] for k in range(3))
-    v_rel = add(v_rel, scale(cross(spin_sum, normal), 0.5))
+    v_rel = _pair_relative_velocity(state.velocities, state.spins, partner, normal,
+                                    physics.friction)
     f_n, _, _, _ = contact_law(gap, normal, v_rel, None, contact_params(params),
                                friction=False, adhesion=physics.adhesion,
                                damping=physics.damping)
