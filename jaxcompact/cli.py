@@ -57,6 +57,54 @@ def cmd_run(args) -> int:
     return 0 if s["status"] == "done" else 1
 
 
+def cmd_sweep(args) -> int:
+    from .sweep import describe, load_sweep
+
+    campaign = load_sweep(args.sweep, _overrides(args.set))
+    out = Path(args.out)
+    if not out.parent.exists():
+        raise SceneError("--out", f"directory {out.parent} does not exist")
+    if args.batch < 1:
+        raise SceneError("--batch", f"must be >= 1, got {args.batch}")
+    if args.time_limit is not None and args.time_limit <= 0:
+        raise SceneError("--time-limit", f"must be > 0 hours, got {args.time_limit}")
+    if args.scheduler and args.executor != "dask":
+        raise SceneError("--scheduler", "only applies to --executor dask")
+    warned = {w for scene in campaign.scenes for w in scene.warnings()}
+    for warning in sorted(warned):
+        print(f"warning: {warning}", file=sys.stderr)
+    print(describe(campaign), file=sys.stderr)
+    from .store import StoreLocked
+    from .sweep import run_campaign
+
+    try:
+        summary = run_campaign(campaign, out, batch=args.batch, executor=args.executor,
+                               scheduler=args.scheduler, workers=args.workers,
+                               task_size=args.task_size,
+                               with_configuration=args.configurations,
+                               retry_failed=args.retry_failed, time_limit_h=args.time_limit)
+    except StoreLocked as err:
+        print(f"jaxcompact: error: {err}", file=sys.stderr)
+        return 2
+    from .store import run_statuses
+
+    statuses = run_statuses(out)
+    wanted = set(_ids(campaign))
+    done = sum(statuses.get(r) == "done" for r in wanted)
+    failed = sum(statuses.get(r) == "failed" for r in wanted)
+    pending = len(wanted) - done - failed
+    print(f"{out}: {done} done, {failed} failed, {pending} pending of {len(wanted)} runs "
+          f"({summary['stored']} run now, {summary['traces']} compilation(s) of the batched "
+          "step)")
+    return 0 if pending == 0 and failed == 0 else 1
+
+
+def _ids(campaign):
+    from .store import run_id
+
+    return [run_id(scene) for scene in campaign.scenes]
+
+
 def cmd_show(args) -> int:
     from .store import read_runs
 
@@ -94,6 +142,43 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                      help="override a scene key (TOML literal), may repeat")
     run.set_defaults(func=cmd_run)
+    sweep = sub.add_parser(
+        "sweep", help="run (or resume) a campaign and write CAMPAIGN.h5",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Run every point of a sweep file that CAMPAIGN.h5 does not hold yet. "
+                    "Scenes that share N, dtype, physics switches and box run as one "
+                    "compiled, vmapped batch whose finished slots are refilled. Each finished "
+                    "run is stored at once and atomically: a killed sweep loses only the runs "
+                    "in flight, and rerunning the same command resumes it. Exit code 0: all "
+                    "runs done; 1: some failed or are still pending; 2: bad input.",
+        epilog="Sweep file: a [scene] table of base keys, a [grid] table of lists (their "
+               "Cartesian product; 'replicas = k' repeats each point with k seeds) and "
+               "optional [[point]] tables.\n\nScene keys:\n" + SCENE_HELP)
+    sweep.add_argument("sweep", help="sweep TOML file")
+    sweep.add_argument("--out", required=True, help="campaign HDF5 file (created or resumed)")
+    sweep.add_argument("--batch", type=int, default=16,
+                       help="slots per compiled batch (default 16; on a CPU small batches "
+                            "are as fast, on a GPU use hundreds)")
+    sweep.add_argument("--executor", choices=("local", "dask"), default="local",
+                       help="local: in this process, the batch split over all local JAX "
+                            "devices; dask: batches as tasks on a Dask cluster")
+    sweep.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                       help="address of a running Dask scheduler (default: start a "
+                            "LocalCluster)")
+    sweep.add_argument("--workers", type=int, default=None,
+                       help="LocalCluster workers, one thread each (default: one per core)")
+    sweep.add_argument("--task-size", type=int, default=None,
+                       help="runs per Dask task (default 4 x batch)")
+    sweep.add_argument("--configurations", action="store_true",
+                       help="also store final positions, velocities, spins and contacts")
+    sweep.add_argument("--retry-failed", action="store_true",
+                       help="run again the points stored as failed")
+    sweep.add_argument("--time-limit", type=float, default=None, metavar="HOURS",
+                       help="start no new run after this many hours (runs in flight "
+                            "finish); rerun to resume")
+    sweep.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                       help="override a scene key at every point (TOML literal), may repeat")
+    sweep.set_defaults(func=cmd_sweep)
     show = sub.add_parser("show", help="print a table of the runs in an HDF5 file")
     show.add_argument("file")
     show.set_defaults(func=cmd_show)

@@ -10,6 +10,7 @@ sees only chunk ends.
 
 from __future__ import annotations
 
+import collections
 import functools
 from typing import NamedTuple
 
@@ -109,6 +110,30 @@ def next_drift_exceeds(state: State, params: Params, physics: Physics, half_skin
     return exceeds
 
 
+def rebuild(state: State, neighbors, skin: float):
+    """Fresh neighbour (and near-wall) lists at the current positions, springs remapped.
+
+    Returns ``(state, neighbors, overflow)``; on overflow the old, valid lists are kept.
+    """
+    fresh = neighbors.update(state.positions)
+    overflow = fresh.did_buffer_overflow.astype(bool)
+    slots = None
+    if state.wall_slots is not None:
+        slots, near = near_wall_slots(state.positions, state.walls, skin,
+                                      state.wall_slots.shape[0])
+        overflow = overflow | (near > slots.shape[0])
+    history = remap_history(neighbors.idx, fresh.idx, state.history)
+    kept = jax.tree_util.tree_map(
+        lambda old, new: jnp.where(overflow, old, new),
+        (neighbors, state.history, state.reference_positions, state.wall_slots,
+         state.reference_walls),
+        (fresh, history, state.positions, slots, state.walls))
+    neighbors, history, reference, slots, reference_walls = kept
+    state = state._replace(history=history, reference_positions=reference, wall_slots=slots,
+                           reference_walls=reference_walls)
+    return state, neighbors, overflow
+
+
 class ChunkInfo(NamedTuple):
     overflow: jnp.ndarray  # the list built at the end overflowed (state still valid)
     rebuilds: jnp.ndarray
@@ -144,27 +169,128 @@ def make_advance(physics: Physics, skin: float):
             s = lax.while_loop(inner_cond, lambda t: step(t, nbrs.idx, params, physics), s)
             # No step right after a rebuild means a single drift exceeds skin/2.
             idle = jnp.where(s.step == before, idle + 1, 0)
-            fresh = nbrs.update(s.positions)
-            overflow = fresh.did_buffer_overflow.astype(bool)
-            slots = None
-            if s.wall_slots is not None:
-                slots, near = near_wall_slots(s.positions, s.walls, skin,
-                                              s.wall_slots.shape[0])
-                overflow = overflow | (near > slots.shape[0])
-            history = remap_history(nbrs.idx, fresh.idx, s.history)
-            kept = jax.tree_util.tree_map(
-                lambda old, new: jnp.where(overflow, old, new),
-                (nbrs, s.history, s.reference_positions, s.wall_slots, s.reference_walls),
-                (fresh, history, s.positions, slots, s.walls))
-            nbrs, history, reference, slots, reference_walls = kept
-            s = s._replace(history=history, reference_positions=reference, wall_slots=slots,
-                           reference_walls=reference_walls)
+            s, nbrs, overflow = rebuild(s, nbrs, skin)
             return s, nbrs, overflow, rebuilds + 1, idle
 
         init = (state, neighbors, jnp.asarray(False), jnp.asarray(0, jnp.int32),
                 jnp.asarray(0, jnp.int32))
         state, neighbors, overflow, rebuilds, idle = lax.while_loop(outer_cond, outer_body, init)
         return state, neighbors, ChunkInfo(overflow, rebuilds, idle >= 2)
+
+    return jax.jit(advance)
+
+
+#: How many times each batched program was traced (one per shape; the sweep logs it).
+TRACES: collections.Counter = collections.Counter()
+
+
+class BatchInfo(NamedTuple):
+    overflow: jnp.ndarray  # scalar: a member's rebuilt list overflowed (all states valid)
+    rebuilds: jnp.ndarray  # (B,) list builds of each member in the chunk
+    too_fast: jnp.ndarray  # (B,) a fresh list could not take a single step
+
+
+def _where(mask, new, old):
+    """Per-member select over the leading (batch) axis of two pytrees."""
+    return jax.tree_util.tree_map(
+        lambda a, b: jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b), new, old)
+
+
+def _gather(tree, ids):
+    return jax.tree_util.tree_map(lambda x: jnp.take(x, ids, axis=0, mode="clip"), tree)
+
+
+def _scatter(tree, ids, mask, sub):
+    """Write ``sub`` back at rows ``ids`` where ``mask``; ids past the batch are dropped."""
+    return jax.tree_util.tree_map(
+        lambda full, part: full.at[ids].set(
+            jnp.where(mask.reshape(mask.shape + (1,) * (part.ndim - 1)), part,
+                      jnp.take(full, ids, axis=0, mode="clip")), mode="drop"),
+        tree, sub)
+
+
+@functools.cache
+def make_batched_advance(physics: Physics, skin: float, batch: int):
+    """Compiled ``advance(states, neighbors, params, n_steps) -> (states, neighbors, info)``
+    for ``batch`` systems stacked on a leading axis (``n_steps`` is per member; 0 idles a
+    slot).
+
+    Each member follows exactly the schedule of :func:`make_advance`: it is stepped while
+    it runs and rebuilt when *its own* next drift could exceed skin/2, plus once at the end
+    of the chunk.  Under ``vmap`` a per-member ``cond`` would rebuild every member at every
+    step, so the step loop instead pauses the whole batch as soon as any running member
+    needs a list, rebuilds only the members that do (gathered, at most ``width`` at a time),
+    and goes on.  A member's trajectory therefore does not depend on its batch companions.
+    """
+    half_skin = 0.5 * skin
+    width = max(1, -(-batch // 8))
+    v_step = jax.vmap(lambda s, idx, p: step(s, idx, p, physics))
+    v_exceeds = jax.vmap(lambda s, p: next_drift_exceeds(s, p, physics, half_skin))
+    v_rebuild = jax.vmap(lambda s, n: rebuild(s, n, skin))
+    v_converged = jax.vmap(converged)
+    v_blown = jax.vmap(blown_up)
+
+    def advance(states: State, neighbors, params: Params, n_steps):
+        TRACES[(physics, skin, batch)] += 1
+        limit = states.step + n_steps
+        worked = n_steps > 0
+
+        def running(s):
+            return (s.step < limit) & ~v_converged(s, params) & ~v_blown(s)
+
+        def inner_cond(carry):
+            s, _ = carry
+            live = running(s)
+            return jnp.any(live) & ~jnp.any(live & v_exceeds(s, params))
+
+        def outer_cond(carry):
+            s, _, overflow, idle, _, _ = carry
+            return jnp.any(running(s)) & ~overflow & ~jnp.any(idle >= 2)
+
+        def outer_body(carry):
+            s, nbrs, overflow, idle, stepped, rebuilds = carry
+
+            def inner_body(c):
+                t, moved = c
+                live = running(t)
+                return _where(live, v_step(t, nbrs.idx, params), t), moved | live
+
+            s, stepped = lax.while_loop(inner_cond, inner_body, (s, stepped))
+            need = running(s) & v_exceeds(s, params)
+            ids = jnp.nonzero(need, size=width, fill_value=batch)[0]
+            valid = ids < batch
+            fresh_s, fresh_n, failed = v_rebuild(_gather(s, ids), _gather(nbrs, ids))
+            ok = valid & ~failed
+            s = _scatter(s, ids, ok, fresh_s)
+            nbrs = _scatter(nbrs, ids, ok, fresh_n)
+            # A member rebuilt twice without a step in between outruns any fresh list.
+            again = jnp.where(jnp.take(stepped, ids, mode="clip"), 0,
+                              jnp.take(idle, ids, mode="clip") + 1)
+            idle = idle.at[ids].set(again, mode="drop")
+            stepped = stepped.at[ids].set(False, mode="drop")
+            rebuilds = rebuilds.at[ids].add(1, mode="drop")
+            return s, nbrs, overflow | jnp.any(valid & failed), idle, stepped, rebuilds
+
+        zeros = jnp.zeros(batch, jnp.int32)
+        init = (states, neighbors, jnp.asarray(False), zeros, jnp.zeros(batch, bool), zeros)
+        states, neighbors, overflow, idle, _, rebuilds = lax.while_loop(
+            outer_cond, outer_body, init)
+        too_fast = idle >= 2
+
+        def closing(args):
+            # Every member that ran ends the chunk on a fresh list, as a single run does.
+            s, nbrs = args
+            fresh_s, fresh_n, failed = v_rebuild(s, nbrs)
+            mask = worked & ~v_blown(s) & ~failed
+            return (_where(mask, fresh_s, s), _where(mask, fresh_n, nbrs),
+                    jnp.any(worked & ~v_blown(s) & failed), mask.astype(jnp.int32))
+
+        def skip(args):
+            return args[0], args[1], jnp.asarray(False), zeros
+
+        states, neighbors, late, closed = lax.cond(
+            ~overflow & ~jnp.any(too_fast), closing, skip, (states, neighbors))
+        return states, neighbors, BatchInfo(overflow | late, rebuilds + closed, too_fast)
 
     return jax.jit(advance)
 

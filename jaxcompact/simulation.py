@@ -127,9 +127,11 @@ class Compaction:
     """Compiled pieces for one scene shape; ``run`` integrates it to the stop test."""
 
     def __init__(self, scene: Scene, configuration: dict[str, np.ndarray] | None = None,
-                 capacity_multiplier: float = 1.25):
+                 capacity_multiplier: float = 1.25, neighbor_fns=None, min_capacity: int = 0):
         """``configuration`` (reduced units: positions, velocities, spins, box) replaces the
-        scene's packing or initial_state; ``capacity_multiplier`` sizes the neighbour list."""
+        scene's packing or initial_state; ``capacity_multiplier`` sizes the neighbour list.
+        A batch passes its shared ``neighbor_fns`` and capacity, so that every member's
+        list has the same structure and width."""
         jax = _jax()
         import jax.numpy as jnp
 
@@ -151,14 +153,16 @@ class Compaction:
         self.box0 = np.asarray(config["box"], np.float64)
         self.skin = scene.skin
         self.capacity_multiplier = capacity_multiplier
-        self.neighbor_fns = make_neighbor_fns(self.box0, self.skin, capacity_multiplier)
+        if neighbor_fns is None:
+            neighbor_fns = make_neighbor_fns(self.box0, self.skin, capacity_multiplier)
+        self.neighbor_fns = neighbor_fns
         self.advance = make_advance(self.physics, self.skin)
         self.skin_increases = 0
         self._forces, self._kinetic = make_helpers(self.physics)
         self._empty_history = empty_history
         dt = self.dtype
         positions = jnp.asarray(config["positions"], dt)
-        self.neighbors = self._allocate(positions)
+        self.neighbors = self._allocate(positions, at_least=min_capacity)
         zeros = jnp.zeros_like(positions)
         friction = self.physics.friction
         walls = jnp.asarray(np.concatenate([np.zeros(3), self.box0]), dt)

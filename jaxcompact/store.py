@@ -81,20 +81,29 @@ def save_results(path: str | Path, results, with_configuration: bool = True) -> 
 
 
 def read_runs(path: str | Path) -> dict[str, dict[str, Any]]:
-    """Every run's attributes and datasets as plain numpy/python values."""
+    """Every run's attributes and datasets as plain numpy/python values (a campaign's
+    not yet merged parts included)."""
     import h5py
 
+    path = Path(path)
+    files = [path]
+    parts = path.with_name(path.name + ".parts")
+    if parts.exists():
+        files += sorted(parts.glob("*.h5"))
+    if not path.exists() and len(files) > 1:
+        files = files[1:]
     out: dict[str, dict[str, Any]] = {}
-    with h5py.File(path, "r") as fh:
-        version = int(fh.attrs.get("schema_version", -1))
-        if version != SCHEMA_VERSION:
-            raise ValueError(f"{path}: schema_version {version}, expected {SCHEMA_VERSION}")
-        for rid, group in fh["runs"].items():
-            run: dict[str, Any] = {"attrs": {k: _plain(v) for k, v in group.attrs.items()}}
-            for name in ("series", "profile", "final"):
-                if name in group:
-                    run[name] = {k: np.asarray(v) for k, v in group[name].items()}
-            out[rid] = run
+    for name in files:
+        with h5py.File(name, "r") as fh:
+            version = int(fh.attrs.get("schema_version", -1))
+            if version != SCHEMA_VERSION:
+                raise ValueError(f"{name}: schema_version {version}, expected {SCHEMA_VERSION}")
+            for rid, group in fh["runs"].items():
+                run: dict[str, Any] = {"attrs": {k: _plain(v) for k, v in group.attrs.items()}}
+                for sub in ("series", "profile", "final"):
+                    if sub in group:
+                        run[sub] = {k: np.asarray(v) for k, v in group[sub].items()}
+                out.setdefault(rid, run)
     return out
 
 
@@ -104,3 +113,144 @@ def _plain(value):
     if isinstance(value, bytes):
         return value.decode()
     return value
+
+
+def _fsync(path: Path) -> None:
+    with open(path, "rb") as fh:
+        os.fsync(fh.fileno())
+
+
+class StoreLocked(RuntimeError):
+    """Another process is writing this campaign file."""
+
+
+class CampaignStore:
+    """One HDF5 file per campaign that a crash cannot corrupt.
+
+    Each finished run is first written whole into its own part file
+    ``CAMPAIGN.h5.parts/<run_id>.h5`` (via a temporary name and a rename).  Parts are merged
+    into ``CAMPAIGN.h5`` by building a complete new copy and renaming it over the old one, so
+    at every instant the campaign file is a complete file.  A kill loses only the runs in
+    flight; the parts it leaves are merged when the store is opened again, and a run already
+    in the file is never written twice.  One writer at a time (a lock file says so).
+    """
+
+    def __init__(self, path: str | Path, attrs: dict[str, Any] | None = None,
+                 with_configuration: bool = False, merge_every_s: float = 600.0):
+        import fcntl
+        import time
+
+        self.path = Path(path)
+        self.parts = self.path.with_name(self.path.name + ".parts")
+        self.attrs = dict(attrs or {})
+        self.with_configuration = with_configuration
+        self.merge_every_s = merge_every_s
+        self._clock = time.monotonic
+        self._last_merge = self._clock()
+        self._lock = open(self.path.with_name(self.path.name + ".lock"), "w")
+        try:
+            fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            self._lock.close()
+            raise StoreLocked(f"{self.path} is being written by another process") from None
+        # Temporaries of a writer that was killed are incomplete by construction.
+        for stale in list(self.path.parent.glob(f".{self.path.name}.tmp-*")) + (
+                list(self.parts.glob(".*.tmp-*")) if self.parts.exists() else []):
+            stale.unlink()
+        self.merge()
+        self.statuses = run_statuses(self.path) if self.path.exists() else {}
+
+    def add(self, result) -> str:
+        """Persist one finished run (atomically); returns its run id."""
+        import h5py
+
+        rid = run_id(result.scene)
+        self.parts.mkdir(exist_ok=True)
+        target = self.parts / f"{rid}.h5"
+        tmp = self.parts / f".{rid}.tmp-{os.getpid()}"
+        with h5py.File(tmp, "w") as fh:
+            fh.attrs["schema_version"] = SCHEMA_VERSION
+            write_run(fh.create_group("runs").create_group(rid), result,
+                      self.with_configuration)
+        _fsync(tmp)
+        os.replace(tmp, target)
+        self.statuses[rid] = result.scalars["status"]
+        if self._clock() - self._last_merge > self.merge_every_s:
+            self.merge()
+        return rid
+
+    def merge(self) -> None:
+        """Fold every part into the campaign file (a new complete copy, then a rename)."""
+        import shutil
+
+        import h5py
+
+        parts = sorted(self.parts.glob("*.h5")) if self.parts.exists() else []
+        self._last_merge = self._clock()
+        if not parts and self.path.exists():
+            return
+        tmp = self.path.with_name(f".{self.path.name}.tmp-{os.getpid()}")
+        try:
+            if self.path.exists():
+                shutil.copyfile(self.path, tmp)
+            with h5py.File(tmp, "a") as fh:
+                version = int(fh.attrs.get("schema_version", SCHEMA_VERSION))
+                if version != SCHEMA_VERSION:
+                    raise ValueError(f"{self.path}: schema_version {version}, expected "
+                                     f"{SCHEMA_VERSION}")
+                fh.attrs["schema_version"] = SCHEMA_VERSION
+                for key, value in self.attrs.items():
+                    fh.attrs[key] = _attr(value)
+                runs = fh.require_group("runs")
+                for part in parts:
+                    with h5py.File(part, "r") as src:
+                        for rid, group in src["runs"].items():
+                            if rid not in runs:
+                                src.copy(group, runs, name=rid)
+            _fsync(tmp)
+            os.replace(tmp, self.path)
+            dir_fd = os.open(self.path.parent, os.O_RDONLY)
+            try:
+                os.fsync(dir_fd)
+            finally:
+                os.close(dir_fd)
+        finally:
+            if tmp.exists():
+                tmp.unlink()
+        for part in parts:
+            part.unlink()
+        if self.parts.exists() and not any(self.parts.iterdir()):
+            self.parts.rmdir()
+
+    def close(self) -> None:
+        import fcntl
+
+        self.merge()
+        fcntl.flock(self._lock, fcntl.LOCK_UN)
+        self._lock.close()
+        lock = Path(self._lock.name)
+        if lock.exists():
+            lock.unlink()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def run_statuses(path: str | Path) -> dict[str, str]:
+    """run_id -> status of every run in a campaign file and its unmerged parts."""
+    import h5py
+
+    path = Path(path)
+    files = [path] if path.exists() else []
+    parts = path.with_name(path.name + ".parts")
+    if parts.exists():
+        files += sorted(parts.glob("*.h5"))
+    out: dict[str, str] = {}
+    for name in files:
+        with h5py.File(name, "r") as fh:
+            for rid, group in fh["runs"].items():
+                out[rid] = _plain(group.attrs.get("status", "done"))
+    return out

@@ -1,0 +1,447 @@
+"""Many compactions of one shape as one compiled, vmapped program whose slots are refilled.
+
+A batch has a fixed width B (a static shape).  Every slot holds one run; all slots advance
+together by chunks of ``series_every`` steps, each on its own schedule (a member that has
+met its stop test is frozen, and list rebuilds are per member, see
+:func:`~jaxcompact.integrate.make_batched_advance`).  After each chunk the host samples
+every member, applies the same stop rules as a single run, hands finished runs to a
+callback and refills their slots with the next pending scenes, so the compiled program
+stays full while runs of very different lengths come and go.
+
+Shapes that must agree inside a batch: N, dtype, the physics switches, the initial box
+(it sizes the cell grid), skin and series_every.  :func:`shape_key` says which scenes can
+share a batch.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import sys
+import time
+from collections.abc import Callable, Iterable
+from typing import Any
+
+import numpy as np
+
+from . import measure
+from .scene import Scene
+from .simulation import GROWTH, MAX_SKIN, WALL_LIST_LIMIT, Compaction, Result, _jax, stationary
+
+
+def shape_key(scene: Scene) -> tuple:
+    """Scenes with equal keys can run in one batch (one compilation)."""
+    from . import packing
+    from .contact import Physics
+
+    if scene.initial_state:
+        box = ("file", scene.initial_state)
+    else:
+        box = tuple(np.round(packing.box_for(scene.n_particles, scene.initial_void_ratio), 9))
+    return (scene.n_particles, scene.dtype, Physics.for_scene(scene), box, scene.skin,
+            scene.series_every)
+
+
+class Member:
+    """One run occupying a slot: its scene, the per-run pieces and its samples."""
+
+    def __init__(self, scene: Scene, compaction: Compaction, started: float):
+        self.scene = scene
+        self.compaction = compaction
+        self.samples: list[dict[str, Any]] = []
+        self.started = started
+        self.rebuilds = 0
+        self.reallocations = 0
+        self.target = 0
+
+
+def _stack(trees):
+    jax = _jax()
+    import jax.numpy as jnp
+
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
+
+
+def _row(tree, i: int):
+    jax = _jax()
+    return jax.tree_util.tree_map(lambda x: x[i], tree)
+
+
+def _set_row(tree, i: int, row):
+    jax = _jax()
+    return jax.tree_util.tree_map(lambda full, x: full.at[i].set(x), tree, row)
+
+
+class Batch:
+    """Run ``scenes`` (all of one :func:`shape_key`) through ``width`` refilled slots.
+
+    ``on_result(result)`` receives every finished run (done or failed) as soon as it ends;
+    ``on_chunk(batch)`` is called after every chunk (progress).
+    """
+
+    def __init__(self, scenes: Iterable[Scene], width: int,
+                 on_result: Callable[[Result], None],
+                 on_chunk: Callable[[Batch], None] | None = None,
+                 capacity_multiplier: float = 1.25):
+        jax = _jax()
+        import jax.numpy as jnp
+
+        from .contact import Physics
+        from .integrate import make_batched_advance
+        from .neighbors import make_neighbor_fns
+
+        self.jax, self.jnp = jax, jnp
+        self.pending = list(scenes)
+        if not self.pending:
+            raise ValueError("a batch needs at least one scene")
+        first = self.pending[0]
+        keys = {shape_key(s) for s in self.pending}
+        if len(keys) != 1:
+            raise ValueError("scenes of one batch must share N, dtype, physics, box, skin "
+                             "and series_every")
+        devices = jax.devices()
+        # The batch axis is split over the local devices, so the width is a multiple of them.
+        width = max(1, min(width, len(self.pending)))
+        self.width = -(-width // len(devices)) * len(devices)
+        self.devices = devices
+        self.on_result = on_result
+        self.on_chunk = on_chunk
+        self.capacity_multiplier = capacity_multiplier
+        self.n = first.n_particles
+        self.series_every = first.series_every
+        self.physics = Physics.for_scene(first)
+        self.skin = first.skin
+        self.skin_increases = 0
+        self.box0 = None
+        self.capacity = 0
+        self.wall_capacity: int | None = 0  # 0: not decided yet; None: no near-wall list
+        self.members: list[Member | None] = [None] * self.width
+        self.states = self.neighbors = self.params = None
+        self.particle_steps = 0
+        self.finished = 0
+        self.failed = 0
+        self.compilations = 0
+        self._make_fns = make_neighbor_fns
+        self._make_advance = make_batched_advance
+        self.neighbor_fns = None
+        self.advance = make_batched_advance(self.physics, self.skin, self.width)
+        self._probe = _make_probe(self.physics)
+        self._converged = _batched_converged()
+
+    # --- building members -------------------------------------------------------------
+    def _new_member(self, scene: Scene) -> Member:
+        from .simulation import initial_configuration
+
+        config = initial_configuration(scene)
+        if self.neighbor_fns is None:
+            self.box0 = np.asarray(config["box"], np.float64)
+            self.neighbor_fns = self._make_fns(self.box0, self.skin, self.capacity_multiplier)
+        compaction = Compaction(scene, configuration=config,
+                                capacity_multiplier=self.capacity_multiplier,
+                                neighbor_fns=self.neighbor_fns, min_capacity=self.capacity)
+        if self.skin != compaction.skin:
+            compaction.skin = self.skin
+        member = Member(scene, compaction, time.perf_counter())
+        width = compaction.neighbors.idx.shape[1]
+        if width > self.capacity:
+            if self.states is not None:
+                self.capacity = max(width, math.ceil(GROWTH * self.capacity), self.capacity + 4)
+                self._reallocate()
+                compaction.neighbors = compaction._allocate(compaction.state.positions,
+                                                            at_least=self.capacity)
+                compaction.state = compaction.state._replace(
+                    history=self._remapped_history(compaction, compaction.neighbors))
+            self.capacity = max(self.capacity, width)
+        self._place_walls(compaction)
+        return member
+
+    def _remapped_history(self, compaction, fresh):
+        from .neighbors import empty_history
+
+        # A new member has no springs yet; only its list width changes.
+        if compaction.state.history is None:
+            return None
+        return empty_history(fresh.idx, compaction.state.history.dtype)
+
+    def _wall_need(self, compaction) -> int:
+        from .walls import near_wall_slots
+
+        state = compaction.state
+        _, count = near_wall_slots(state.positions, state.walls, self.skin, 1)
+        return math.ceil(GROWTH * int(count)) + 16
+
+    def _place_walls(self, compaction) -> None:
+        """Give a member the batch's near-wall list (same width for everyone)."""
+        from .walls import near_wall_slots
+
+        need = self._wall_need(compaction)
+        if self.wall_capacity == 0:
+            self.wall_capacity = None if need > WALL_LIST_LIMIT * self.n else need
+        elif self.wall_capacity is not None and need > self.wall_capacity:
+            self.wall_capacity = max(need, math.ceil(GROWTH * self.wall_capacity))
+            if self.states is not None:
+                self._reallocate()
+        state = compaction.state
+        slots = None
+        if self.wall_capacity is not None:
+            slots, _ = near_wall_slots(state.positions, state.walls, self.skin,
+                                       self.wall_capacity)
+        compaction.state = state._replace(wall_slots=slots)
+
+    def _put(self, i: int, member: Member) -> None:
+        compaction = member.compaction
+        state, nbrs, params = compaction.state, compaction.neighbors, compaction.params
+        if self.states is None:
+            # The first member fixes the structure; idle slots hold copies of it.
+            self.states = _stack([state] * self.width)
+            self.neighbors = _stack([nbrs] * self.width)
+            self.params = _stack([params] * self.width)
+        else:
+            self.states = _set_row(self.states, i, state)
+            self.neighbors = _set_row(self.neighbors, i, nbrs)
+            self.params = _set_row(self.params, i, params)
+        self.members[i] = member
+        member.samples.append(self._snapshots([i])[i])
+
+    def _place(self) -> None:
+        """Split the batch axis over the local devices (a no-op on one device)."""
+        if len(self.devices) == 1:
+            return
+        jax = self.jax
+        from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+        sharding = NamedSharding(Mesh(np.array(self.devices), ("batch",)),
+                                 PartitionSpec("batch"))
+        self.states, self.neighbors, self.params = jax.device_put(
+            (self.states, self.neighbors, self.params), sharding)
+
+    # --- lists ------------------------------------------------------------------------
+    def _reallocate(self) -> None:
+        """Every member on fresh lists of the batch's (grown) widths at its current positions;
+        springs follow their partners."""
+        from .neighbors import remap_history
+        from .walls import near_wall_slots
+
+        rows = []
+        natural = []
+        live = [i for i, m in enumerate(self.members) if m is not None] or [0]
+        for i in range(self.width):
+            # An idle slot may hold a blown-up state; it gets a copy of a live member.
+            j = i if self.members[i] is not None else live[0]
+            state, nbrs = _row(self.states, j), _row(self.neighbors, j)
+            natural.append(self.neighbor_fns.allocate(state.positions).idx.shape[1])
+            rows.append((state, nbrs))
+        self.capacity = max([self.capacity] + natural)
+        if self.wall_capacity is not None:
+            needs = [self._wall_need(_Holder(state)) for state, _ in rows]
+            if max(needs) > self.wall_capacity:
+                self.wall_capacity = max(max(needs), math.ceil(GROWTH * self.wall_capacity))
+        states, lists = [], []
+        for state, old in rows:
+            fresh = self.neighbor_fns.allocate(state.positions)
+            if fresh.idx.shape[1] < self.capacity:
+                fresh = self.neighbor_fns.allocate(
+                    state.positions, extra_capacity=self.capacity - fresh.idx.shape[1])
+            slots = None
+            if self.wall_capacity is not None:
+                slots, _ = near_wall_slots(state.positions, state.walls, self.skin,
+                                           self.wall_capacity)
+            states.append(state._replace(
+                history=remap_history(old.idx, fresh.idx, state.history),
+                reference_positions=state.positions, wall_slots=slots,
+                reference_walls=state.walls))
+            lists.append(fresh)
+        self.states = _stack(states)
+        self.neighbors = _stack(lists)
+        self._place()
+        for member in self.members:
+            if member is not None:
+                member.reallocations += 1
+
+    def _widen_skin(self, too_fast: np.ndarray) -> None:
+        """Double the batch's skin (like a single run); members that outrun even the widest
+        skin fail and the others go on."""
+        if self.skin >= MAX_SKIN:
+            for i in np.flatnonzero(too_fast):
+                member = self.members[i]
+                if member is not None:
+                    step = int(member.samples[-1]["step"])
+                    self._finish(i, "failed",
+                                 f"at step {step} a particle moves more than skin/2 = "
+                                 f"{self.skin / 2:g} d in one step even with the widest "
+                                 "skin: lower 'dt_factor'")
+            return
+        self.skin = min(2.0 * self.skin, MAX_SKIN)
+        self.skin_increases += 1
+        self.neighbor_fns = self._make_fns(self.box0, self.skin, self.capacity_multiplier)
+        self.advance = self._make_advance(self.physics, self.skin, self.width)
+        self.capacity = 0
+        self._reallocate()
+        print(f"notice: a particle moved more than half the skin in one step; the batch's "
+              f"skin widened to {self.skin:g} d", file=sys.stderr)
+
+    # --- host loop --------------------------------------------------------------------
+    def _snapshots(self, which) -> dict[int, dict[str, Any]]:
+        step, kinetic, elastic, walls, count = (
+            np.asarray(a) for a in self._probe(self.states, self.neighbors.idx, self.params))
+        out = {}
+        for i in which:
+            scene = self.members[i].scene
+            w = walls[i].astype(np.float64)
+            out[i] = {
+                "step": int(step[i]),
+                "sim_time": int(step[i]) * float(self.params.dt[i]) * scene.time_unit_s,
+                "void_ratio": measure.void_ratio(w[3:] - w[:3], self.n),
+                "Z": 2.0 * int(count[i]) / self.n,
+                "kinetic": float(kinetic[i]),
+                "elastic": float(elastic[i]),
+                "walls": w,
+            }
+        return out
+
+    def _finish(self, i: int, reason: str, failure: str = "") -> None:
+        member = self.members[i]
+        compaction = member.compaction
+        compaction.state = _row(self.states, i)
+        compaction.neighbors = _row(self.neighbors, i)
+        compaction.skin = self.skin
+        compaction.rebuilds = member.rebuilds
+        compaction.reallocations = member.reallocations
+        wall_time = time.perf_counter() - member.started
+        result = compaction._result(member.samples, reason, failure, wall_time)
+        self.members[i] = None
+        self.finished += 1
+        self.failed += bool(failure)
+        self.on_result(result)
+
+    def _check(self, i: int, converged: np.ndarray) -> bool:
+        """The single run's pre-chunk stop rules; True when member i has finished."""
+        member = self.members[i]
+        scene = member.scene
+        last = member.samples[-1]
+        if converged[i]:
+            self._finish(i, "energy")
+        elif scene.stop_rule == "stationary" and scene.stop_ratio > 0 and stationary(
+                member.samples, scene.stationary_window, scene.stationary_tol):
+            self._finish(i, "stationary")
+        elif last["step"] >= scene.max_steps:
+            self._finish(i, "max_steps")
+        else:
+            return False
+        return True
+
+    def _fill(self) -> None:
+        while True:
+            changed = False
+            for i in range(self.width):
+                if self.members[i] is None and self.pending:
+                    self._put(i, self._new_member(self.pending.pop(0)))
+                    changed = True
+            if changed:
+                self._place()
+            converged = np.asarray(self._converged(self.states, self.params))
+            for i in range(self.width):
+                if self.members[i] is not None and self._check(i, converged):
+                    changed = True
+            if not changed:
+                return
+
+    @property
+    def running(self) -> int:
+        return sum(m is not None for m in self.members)
+
+    def run(self) -> None:
+        while True:
+            self._fill()
+            active = [i for i, m in enumerate(self.members) if m is not None]
+            if not active:
+                return
+            for i in active:
+                member = self.members[i]
+                step = member.samples[-1]["step"]
+                member.target = step + min(self.series_every, member.scene.max_steps - step)
+            before = np.asarray(self.states.step)
+            self._chunk(active)
+            after = np.asarray(self.states.step)
+            self.particle_steps += int(np.sum(after - before)) * self.n
+            snaps = self._snapshots(active)
+            kinetic = np.asarray(self.states.kinetic)
+            elastic = np.asarray(self.states.elastic)
+            for i in active:
+                member = self.members[i]
+                if member is None:  # failed inside the chunk
+                    continue
+                if not (math.isfinite(float(kinetic[i])) and math.isfinite(float(elastic[i]))):
+                    self._finish(i, "failed", f"non-finite energy at step {int(after[i])}")
+                    continue
+                member.samples.append(snaps[i])
+                walls = snaps[i]["walls"]
+                if not np.all(walls[3:] > walls[:3]):
+                    self._finish(i, "failed", f"walls crossed at step {int(after[i])}")
+            if self.on_chunk is not None:
+                self.on_chunk(self)
+
+    def _chunk(self, active: list[int]) -> None:
+        """Advance every active member to its target (less if it stops), handling overflow
+        and skin widening like a single run's ``advance_steps``."""
+        jnp = self.jnp
+        while True:
+            steps = np.asarray(self.states.step)
+            n_steps = np.zeros(self.width, np.int64)
+            for i in active:
+                if self.members[i] is not None:
+                    n_steps[i] = max(self.members[i].target - int(steps[i]), 0)
+            if not np.any(n_steps):
+                return
+            self.states, self.neighbors, info = self.advance(
+                self.states, self.neighbors, self.params, jnp.asarray(n_steps))
+            rebuilds = np.asarray(info.rebuilds)
+            for i in active:
+                if self.members[i] is not None:
+                    self.members[i].rebuilds += int(rebuilds[i])
+            too_fast = np.asarray(info.too_fast)
+            if np.any(too_fast):
+                self._widen_skin(too_fast)
+                continue
+            if bool(info.overflow):
+                self._reallocate()
+                continue
+            return
+
+
+class _Holder:
+    """Duck-typed stand-in with a ``state`` attribute, for :meth:`Batch._wall_need`."""
+
+    def __init__(self, state):
+        self.state = state
+
+
+@functools.cache
+def _batched_converged():
+    jax = _jax()
+    from .integrate import converged
+
+    return jax.jit(jax.vmap(converged))
+
+
+_PROBES: dict = {}
+
+
+def _make_probe(physics):
+    """Compiled per-member step, energies, walls and pair-contact count (for samples)."""
+    if physics in _PROBES:
+        return _PROBES[physics]
+    jax = _jax()
+    import jax.numpy as jnp
+
+    from .forces import pair_geometry
+
+    def probe(state, idx):
+        gap, _, _, _ = pair_geometry(state.positions, idx)
+        rows = jnp.arange(idx.shape[0])
+        touching = (gap < 0) & (rows[None, :] < idx.T)
+        return state.step, state.kinetic, state.elastic, state.walls, jnp.sum(touching)
+
+    batched = jax.jit(jax.vmap(probe))
+    _PROBES[physics] = fn = (lambda states, idx, params: batched(states, idx))
+    return fn

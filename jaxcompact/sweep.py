@@ -1,0 +1,298 @@
+"""Campaigns: expand a sweep file into scenes, batch them by shape, run, store resumably.
+
+Sweep file (TOML)::
+
+    [scene]              # base scene keys (physical units)
+    n_particles = 500
+    [grid]               # each key maps to a list; the campaign is their Cartesian product
+    sigma_c_mpa = [0.002, 0.2, 20]
+    pressure_mpa = [0.01, 0.1]
+    replicas = 2         # each point with seeds seed, seed + 1, ...
+    [[point]]            # optional extra explicit points (keys over the base)
+    sigma_c_mpa = 400
+
+Executors: ``local`` runs every shape group in this process as a refilled, vmapped batch
+(its batch axis split over the local JAX devices when there are several); ``dask`` sends
+pieces of the groups as tasks to a Dask distributed cluster (a LocalCluster unless a
+scheduler address is given) and the client alone writes the store.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import os
+import sys
+import time
+import tomllib
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from .scene import KEYS, Scene, SceneError
+
+#: XLA settings for one-thread workers: small systems run faster one per core than split
+#: over two (measured in the throughput benchmark), so a CPU cluster runs one per core.
+SINGLE_THREAD_XLA = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+
+
+@dataclasses.dataclass
+class Campaign:
+    name: str
+    text: str
+    scenes: list[Scene]
+
+
+def load_sweep(path: str | Path, overrides: dict[str, Any] | None = None) -> Campaign:
+    """Read and validate a sweep file; every scene is checked before anything runs."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+        data = tomllib.loads(text)
+    except FileNotFoundError:
+        raise SceneError("path", f"sweep file {path} does not exist") from None
+    except tomllib.TOMLDecodeError as err:
+        raise SceneError("path", f"{path} is not valid TOML: {err}") from None
+    extra = sorted(set(data) - {"scene", "grid", "point"})
+    if extra:
+        raise SceneError(extra[0], "unknown table in a sweep file (allowed: [scene], [grid], "
+                                   "[[point]])")
+    base = dict(data.get("scene", {}))
+    grid = dict(data.get("grid", {}))
+    replicas = grid.pop("replicas", 1)
+    if isinstance(replicas, bool) or not isinstance(replicas, int) or replicas < 1:
+        raise SceneError("replicas", f"must be an integer >= 1, got {replicas!r}")
+    for key, values in grid.items():
+        if key not in KEYS:
+            raise SceneError(key, f"unknown key in [grid]; known keys are {', '.join(KEYS)}")
+        if not isinstance(values, list) or not values:
+            raise SceneError(key, f"[grid] values must be a non-empty list, got {values!r}")
+    points = data.get("point", [])
+    if not isinstance(points, list) or not all(isinstance(p, dict) for p in points):
+        raise SceneError("point", "[[point]] must be an array of tables")
+    combos: list[dict[str, Any]] = []
+    if grid:
+        keys = list(grid)
+        combos += [dict(zip(keys, values, strict=True))
+                   for values in itertools.product(*grid.values())]
+    combos += [dict(p) for p in points]
+    if not combos:
+        combos = [{}]
+    overrides = dict(overrides or {})
+    scenes: list[Scene] = []
+    seen: set[str] = set()
+    from .store import run_id
+
+    for number, combo in enumerate(combos):
+        values = {**base, **combo, **overrides}
+        seed = values.get("seed", KEYS["seed"][1])
+        for replica in range(replicas):
+            values["seed"] = seed + replica
+            try:
+                scene = Scene.from_dict(values)
+            except SceneError as err:
+                where = ", ".join(f"{k} = {v!r}" for k, v in combo.items())
+                raise SceneError(err.key, f"{err} (campaign point {number}: {where})") from None
+            rid = run_id(scene)
+            if rid not in seen:
+                seen.add(rid)
+                scenes.append(scene)
+    return Campaign(path.stem, text, scenes)
+
+
+def group_by_shape(scenes: list[Scene]) -> list[list[Scene]]:
+    """Scenes that can share one compiled batch, in campaign order."""
+    from .batch import shape_key
+
+    groups: dict[tuple, list[Scene]] = {}
+    for scene in scenes:
+        groups.setdefault(shape_key(scene), []).append(scene)
+    return list(groups.values())
+
+
+class SweepProgress:
+    """Live campaign progress on stderr: runs done / failed / running / pending,
+    particle-steps per second, points per hour and an ETA."""
+
+    def __init__(self, total: int, already: int, stream=None, interval: float | None = None):
+        self.stream = stream or sys.stderr
+        tty = self.stream.isatty()
+        self.interval = interval if interval is not None else (1.0 if tty else 30.0)
+        self.total, self.already = total, already
+        self.done = self.failed = self.running = 0
+        self.particle_steps = 0
+        self.started = time.perf_counter()
+        self.last = 0.0
+
+    def result(self, result) -> None:
+        self.done += 1
+        self.failed += result.scalars["status"] == "failed"
+        if result.scalars["status"] == "failed":
+            self.stream.write(f"\nrun failed: {result.scalars['failure']}\n")
+        self.show()
+
+    def show(self, final: bool = False) -> None:
+        now = time.perf_counter()
+        if not final and now - self.last < self.interval:
+            return
+        self.last = now
+        elapsed = now - self.started
+        pending = self.total - self.already - self.done - self.running
+        rate = self.particle_steps / elapsed if elapsed > 0 else 0.0
+        per_hour = 3600.0 * self.done / elapsed if elapsed > 0 else 0.0
+        remaining = pending + self.running
+        eta = f"{remaining / per_hour:.2f} h" if per_hour > 0 and remaining else "?"
+        if not remaining:
+            eta = "0"
+        line = (f"runs {self.already + self.done}/{self.total} done ({self.failed} failed), "
+                f"{self.running} running, {max(pending, 0)} pending | "
+                f"{rate / 1e6:.3g} M particle-steps/s, {per_hour:.3g} runs/h | ETA {eta} "
+                f"[{elapsed:.0f} s]")
+        tty = self.stream.isatty()
+        end = "\n" if final or not tty else ""
+        self.stream.write(("\r" if tty else "") + line + end)
+        self.stream.flush()
+
+
+def _pieces(group: list[Scene], size: int) -> list[list[Scene]]:
+    return [group[i:i + size] for i in range(0, len(group), size)]
+
+
+def run_batch(scenes: list[Scene], width: int, capacity_multiplier: float = 1.25):
+    """Run scenes of one shape as one refilled batch and return their results (the Dask
+    task; also usable directly)."""
+    from .batch import Batch
+
+    results = []
+    Batch(scenes, width, results.append, capacity_multiplier=capacity_multiplier).run()
+    return results
+
+
+def run_campaign(campaign: Campaign, out: str | Path, batch: int = 16,
+                 executor: str = "local", scheduler: str | None = None,
+                 workers: int | None = None, task_size: int | None = None,
+                 with_configuration: bool = False, retry_failed: bool = False,
+                 time_limit_h: float | None = None, progress: SweepProgress | None = None,
+                 log: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Run every scene of ``campaign`` that ``out`` does not hold yet; returns a summary."""
+    from .store import CampaignStore, run_id
+
+    log = log or (lambda msg: print(msg, file=sys.stderr))
+    if batch < 1:
+        raise SceneError("--batch", f"must be >= 1, got {batch}")
+    if executor not in ("local", "dask"):
+        raise SceneError("--executor", f'must be "local" or "dask", got {executor!r}')
+    attrs = {"campaign": campaign.name, "campaign_toml": campaign.text}
+    store = CampaignStore(out, attrs, with_configuration=with_configuration)
+    try:
+        skip = {rid for rid, status in store.statuses.items()
+                if status == "done" or not retry_failed}
+        todo = [s for s in campaign.scenes if run_id(s) not in skip]
+        already = len(campaign.scenes) - len(todo)
+        if already:
+            log(f"resuming {out}: {already} of {len(campaign.scenes)} runs already stored")
+        groups = group_by_shape(todo)
+        progress = progress or SweepProgress(len(campaign.scenes), already)
+        deadline = None if time_limit_h is None else time.monotonic() + 3600.0 * time_limit_h
+        stored = []
+
+        def keep(result):
+            stored.append(store.add(result))
+            progress.result(result)
+
+        if executor == "local":
+            _run_local(groups, batch, keep, progress, deadline, log)
+        else:
+            _run_dask(groups, batch, keep, progress, scheduler, workers,
+                      task_size or 4 * batch, deadline, log)
+        progress.running = 0
+        progress.show(final=True)
+    finally:
+        store.close()
+    from .integrate import TRACES
+
+    return {"stored": len(stored), "already": already, "groups": len(groups),
+            "traces": sum(TRACES.values())}
+
+
+def _run_local(groups, batch, keep, progress, deadline, log) -> None:
+    from .batch import Batch
+    from .integrate import TRACES
+
+    for group in groups:
+        if deadline is not None and time.monotonic() > deadline:
+            log("time limit reached: the remaining runs stay pending (rerun to resume)")
+            return
+        first = group[0]
+        before = sum(TRACES.values())
+        started = progress.particle_steps
+
+        def on_chunk(b, started=started):
+            progress.running = b.running
+            progress.particle_steps = started + b.particle_steps
+            if deadline is not None and time.monotonic() > deadline and b.pending:
+                log(f"time limit reached: {len(b.pending)} runs of this group stay pending")
+                b.pending.clear()
+            progress.show()
+
+        runner = Batch(group, batch, keep, on_chunk)
+        log(f"batch of {runner.width} for {len(group)} runs: N = {first.n_particles}, "
+            f"{first.dtype}, {runner.physics}")
+        runner.run()
+        log(f"  compiled the batched step {sum(TRACES.values()) - before} time(s) for this "
+            f"group (one per neighbour-list width; {runner.capacity} slots at the end)")
+
+
+def _dask_client(scheduler, workers):
+    from distributed import Client, LocalCluster
+
+    if scheduler:
+        return Client(scheduler), None
+    n = workers or os.cpu_count() or 1
+    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                           dashboard_address=None,
+                           env={"XLA_FLAGS": SINGLE_THREAD_XLA, "JAX_PLATFORMS": "cpu"})
+    return Client(cluster), cluster
+
+
+def _run_dask(groups, batch, keep, progress, scheduler, workers, task_size, deadline,
+              log) -> None:
+    from distributed import as_completed
+
+    client, cluster = _dask_client(scheduler, workers)
+    try:
+        log(f"dask: {len(client.scheduler_info()['workers'])} workers at "
+            f"{client.scheduler.address}")
+        tasks = [piece for group in groups for piece in _pieces(group, task_size)]
+        futures = {client.submit(run_batch, piece, batch, pure=False): piece
+                   for piece in tasks}
+        progress.running = min(len(futures) * batch, sum(len(t) for t in tasks))
+        for future in as_completed(futures):
+            piece = futures[future]
+            try:
+                results = future.result()
+            except Exception as err:  # a lost worker or a crash: the runs stay pending
+                log(f"dask task of {len(piece)} runs raised {type(err).__name__}: {err}; "
+                    "they stay pending")
+                continue
+            progress.running = max(progress.running - len(results), 0)
+            progress.particle_steps += sum(r.scalars["steps"] * r.scene.n_particles
+                                           for r in results)
+            for result in results:
+                keep(result)
+            if deadline is not None and time.monotonic() > deadline:
+                log("time limit reached: cancelling the tasks not finished yet")
+                for other in futures:
+                    other.cancel()
+                break
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def describe(campaign: Campaign) -> str:
+    groups = group_by_shape(campaign.scenes)
+    sizes = sorted({s.n_particles for s in campaign.scenes})
+    return (f"campaign {campaign.name}: {len(campaign.scenes)} runs in {len(groups)} shape "
+            f"group(s), N = {', '.join(map(str, sizes))}")
