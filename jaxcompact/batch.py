@@ -26,7 +26,16 @@ import numpy as np
 
 from . import measure
 from .scene import Scene
-from .simulation import GROWTH, MAX_SKIN, WALL_LIST_LIMIT, Compaction, Result, _jax, stationary
+from .simulation import (
+    GROWTH,
+    MAX_SKIN,
+    WALL_LIST_LIMIT,
+    Compaction,
+    Result,
+    _jax,
+    _update_list,
+    stationary,
+)
 
 
 def shape_key(scene: Scene) -> tuple:
@@ -124,12 +133,14 @@ class Batch:
         self._make_fns = make_neighbor_fns
         self._make_advance = make_batched_advance
         self.neighbor_fns = None
+        self.template = None
         self.advance = make_batched_advance(self.physics, self.skin, self.width)
         self._probe = _make_probe(self.physics)
         self._converged = _batched_converged()
 
     # --- building members -------------------------------------------------------------
     def _new_member(self, scene: Scene) -> Member:
+        from .neighbors import empty_history
         from .simulation import initial_configuration
 
         config = initial_configuration(scene)
@@ -138,30 +149,41 @@ class Batch:
             self.neighbor_fns = self._make_fns(self.box0, self.skin, self.capacity_multiplier)
         compaction = Compaction(scene, configuration=config,
                                 capacity_multiplier=self.capacity_multiplier,
-                                neighbor_fns=self.neighbor_fns, min_capacity=self.capacity)
-        if self.skin != compaction.skin:
-            compaction.skin = self.skin
-        member = Member(scene, compaction, time.perf_counter())
-        width = compaction.neighbors.idx.shape[1]
-        if width > self.capacity:
-            if self.states is not None:
-                self.capacity = max(width, math.ceil(GROWTH * self.capacity), self.capacity + 4)
-                self._reallocate()
-                compaction.neighbors = compaction._allocate(compaction.state.positions,
-                                                            at_least=self.capacity)
-                compaction.state = compaction.state._replace(
-                    history=self._remapped_history(compaction, compaction.neighbors))
-            self.capacity = max(self.capacity, width)
+                                neighbor_fns=self.neighbor_fns,
+                                neighbor_template=self.template)
+        compaction.skin = self.skin
+        positions = compaction.state.positions
+        if self.template is None:
+            self.template = self._make_template([positions], 0)
+        fresh = _update_list(self.template, positions)
+        if fresh.did_buffer_overflow:
+            self._reallocate(extra=[positions])
+            fresh = _update_list(self.template, positions)
+        compaction.neighbors = fresh
+        if compaction.state.history is not None:
+            # A new member has no springs yet; only the width of its list changes.
+            compaction.state = compaction.state._replace(
+                history=empty_history(fresh.idx, compaction.state.history.dtype))
         self._place_walls(compaction)
-        return member
+        return Member(scene, compaction, time.perf_counter())
 
-    def _remapped_history(self, compaction, fresh):
-        from .neighbors import empty_history
-
-        # A new member has no springs yet; only its list width changes.
-        if compaction.state.history is None:
-            return None
-        return empty_history(fresh.idx, compaction.state.history.dtype)
+    def _make_template(self, positions: list, at_least: int):
+        """One allocated list whose structure (cell and slot capacities) every member's list
+        shares: members' lists are this template's ``update`` at their positions, so the
+        batch stacks and compiles once.  Sized so that every given configuration fits."""
+        extra = 0
+        at_least = min(at_least, self.n - 1)  # a Dense list never holds more than N - 1
+        while True:
+            template = self.neighbor_fns.allocate(positions[0], extra_capacity=extra)
+            short = at_least - template.idx.shape[1]
+            if short > 0:
+                extra += short
+                continue
+            if not any(bool(_update_list(template, x).did_buffer_overflow)
+                       for x in positions):
+                self.capacity = template.idx.shape[1]
+                return template
+            extra += max(4, math.ceil((GROWTH - 1.0) * template.idx.shape[1]))
 
     def _wall_need(self, compaction) -> int:
         from .walls import near_wall_slots
@@ -180,7 +202,7 @@ class Batch:
         elif self.wall_capacity is not None and need > self.wall_capacity:
             self.wall_capacity = max(need, math.ceil(GROWTH * self.wall_capacity))
             if self.states is not None:
-                self._reallocate()
+                self._reallocate(grow=False)
         state = compaction.state
         slots = None
         if self.wall_capacity is not None:
@@ -216,32 +238,28 @@ class Batch:
             (self.states, self.neighbors, self.params), sharding)
 
     # --- lists ------------------------------------------------------------------------
-    def _reallocate(self) -> None:
-        """Every member on fresh lists of the batch's (grown) widths at its current positions;
-        springs follow their partners."""
+    def _reallocate(self, extra: list | None = None, grow: bool = True) -> None:
+        """Every member on a fresh list of a new, larger template at its current positions
+        (springs follow their partners); ``extra`` configurations must fit too."""
         from .neighbors import remap_history
         from .walls import near_wall_slots
 
-        rows = []
-        natural = []
         live = [i for i, m in enumerate(self.members) if m is not None] or [0]
+        rows = []
         for i in range(self.width):
             # An idle slot may hold a blown-up state; it gets a copy of a live member.
             j = i if self.members[i] is not None else live[0]
-            state, nbrs = _row(self.states, j), _row(self.neighbors, j)
-            natural.append(self.neighbor_fns.allocate(state.positions).idx.shape[1])
-            rows.append((state, nbrs))
-        self.capacity = max([self.capacity] + natural)
+            rows.append((_row(self.states, j), _row(self.neighbors, j)))
+        positions = [state.positions for state, _ in rows] + list(extra or [])
+        at_least = math.ceil(GROWTH * self.capacity) if grow and self.capacity else 0
+        self.template = self._make_template(positions, at_least)
         if self.wall_capacity is not None:
             needs = [self._wall_need(_Holder(state)) for state, _ in rows]
             if max(needs) > self.wall_capacity:
                 self.wall_capacity = max(max(needs), math.ceil(GROWTH * self.wall_capacity))
         states, lists = [], []
         for state, old in rows:
-            fresh = self.neighbor_fns.allocate(state.positions)
-            if fresh.idx.shape[1] < self.capacity:
-                fresh = self.neighbor_fns.allocate(
-                    state.positions, extra_capacity=self.capacity - fresh.idx.shape[1])
+            fresh = _update_list(self.template, state.positions)
             slots = None
             if self.wall_capacity is not None:
                 slots, _ = near_wall_slots(state.positions, state.walls, self.skin,
@@ -275,8 +293,7 @@ class Batch:
         self.skin_increases += 1
         self.neighbor_fns = self._make_fns(self.box0, self.skin, self.capacity_multiplier)
         self.advance = self._make_advance(self.physics, self.skin, self.width)
-        self.capacity = 0
-        self._reallocate()
+        self._reallocate(grow=False)
         print(f"notice: a particle moved more than half the skin in one step; the batch's "
               f"skin widened to {self.skin:g} d", file=sys.stderr)
 

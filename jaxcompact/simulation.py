@@ -49,6 +49,17 @@ def _jax():
     return jax
 
 
+def _update_list(neighbors, positions):
+    """A rebuild of ``neighbors`` at ``positions`` (compiled once per list structure)."""
+    global _UPDATE
+    if _UPDATE is None:
+        _UPDATE = _jax().jit(lambda nbrs, x: nbrs.update(x))
+    return _UPDATE(neighbors, positions)
+
+
+_UPDATE = None
+
+
 def read_initial_state(scene: Scene) -> dict[str, np.ndarray]:
     """Positions etc. of ``scene.initial_state`` converted to reduced units (validated)."""
     import h5py
@@ -127,7 +138,8 @@ class Compaction:
     """Compiled pieces for one scene shape; ``run`` integrates it to the stop test."""
 
     def __init__(self, scene: Scene, configuration: dict[str, np.ndarray] | None = None,
-                 capacity_multiplier: float = 1.25, neighbor_fns=None, min_capacity: int = 0):
+                 capacity_multiplier: float = 1.25, neighbor_fns=None, min_capacity: int = 0,
+                 neighbor_template=None):
         """``configuration`` (reduced units: positions, velocities, spins, box) replaces the
         scene's packing or initial_state; ``capacity_multiplier`` sizes the neighbour list.
         A batch passes its shared ``neighbor_fns`` and capacity, so that every member's
@@ -162,7 +174,14 @@ class Compaction:
         self._empty_history = empty_history
         dt = self.dtype
         positions = jnp.asarray(config["positions"], dt)
-        self.neighbors = self._allocate(positions, at_least=min_capacity)
+        self.neighbors = None
+        if neighbor_template is not None:
+            # A batch's members share the template's structure (and skip an allocation).
+            fresh = _update_list(neighbor_template, positions)
+            if not bool(fresh.did_buffer_overflow):
+                self.neighbors = fresh
+        if self.neighbors is None:
+            self.neighbors = self._allocate(positions, at_least=min_capacity)
         zeros = jnp.zeros_like(positions)
         friction = self.physics.friction
         walls = jnp.asarray(np.concatenate([np.zeros(3), self.box0]), dt)
