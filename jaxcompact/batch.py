@@ -44,7 +44,10 @@ def shape_key(scene: Scene) -> tuple:
     from .contact import Physics
 
     if scene.initial_state:
-        box = ("file", scene.initial_state)
+        import h5py
+
+        with h5py.File(scene.initial_state, "r") as fh:
+            box = tuple(np.round(np.asarray(fh.attrs["box_m"]) / scene.diameter_m, 9))
     else:
         box = tuple(np.round(packing.box_for(scene.n_particles, scene.initial_void_ratio), 9))
     return (scene.n_particles, scene.dtype, Physics.for_scene(scene), box, scene.skin,
@@ -381,13 +384,12 @@ class Batch:
             self._chunk(active)
             after = np.asarray(self.states.step)
             self.particle_steps += int(np.sum(after - before)) * self.n
+            active = [i for i in active if self.members[i] is not None]  # some failed
             snaps = self._snapshots(active)
             kinetic = np.asarray(self.states.kinetic)
             elastic = np.asarray(self.states.elastic)
             for i in active:
                 member = self.members[i]
-                if member is None:  # failed inside the chunk
-                    continue
                 if not (math.isfinite(float(kinetic[i])) and math.isfinite(float(elastic[i]))):
                     self._finish(i, "failed", f"non-finite energy at step {int(after[i])}")
                     continue

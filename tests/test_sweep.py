@@ -1,0 +1,347 @@
+"""Campaigns: batched runs equal single runs, refill order, failure isolation, one
+compilation per shape, the kill-safe store (a real process killed mid-sweep), Dask and
+device sharding."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from jaxcompact.scene import Scene, SceneError
+
+# Short horizons: the dynamics is chaotic (rounding differences grow ~e-fold every
+# ~150 steps here), so "the same run" is checked where rounding has not grown yet.
+BASE = dict(n_particles=30, max_steps=1000, series_every=250, stationary_window=500,
+            stationary_tol=0.1)
+# Runs of different lengths, so that in a batch of 2 the third run fills the slot of the
+# short one while the first is still going.
+POINTS = [(1.0, 0.1, 0, 1000), (10.0, 1.0, 1, 500), (0.05, 0.5, 2, 1000)]
+
+
+def campaign_scenes(**extra):
+    return [Scene.from_dict({**BASE, "sigma_c_mpa": c, "pressure_mpa": p, "seed": s,
+                             "max_steps": n, **extra})
+            for c, p, s, n in POINTS]
+
+
+def by_seed(results):
+    return {r.scene.seed: r for r in results}
+
+
+def assert_same_run(a, b, tol=1e-10):
+    assert a.scalars["status"] == b.scalars["status"]
+    assert a.scalars["steps"] == b.scalars["steps"]
+    assert a.scalars["stop_reason"] == b.scalars["stop_reason"]
+    assert a.scalars["Z"] == b.scalars["Z"]
+    d = a.scene.diameter_m
+    assert np.max(np.abs(a.final["positions"] - b.final["positions"])) / d < tol
+    assert abs(a.scalars["void_ratio"] - b.scalars["void_ratio"]) < tol
+    np.testing.assert_allclose(a.series["void_ratio"], b.series["void_ratio"], rtol=0,
+                               atol=tol)
+
+
+@pytest.fixture(scope="module")
+def runs():
+    """The same three scenes as single runs, in a refilled batch of 2 and reversed in a
+    batch of 3, with the number of compilations of each batch."""
+    from jaxcompact.batch import Batch
+    from jaxcompact.integrate import TRACES
+    from jaxcompact.simulation import Compaction
+
+    scenes = campaign_scenes()
+    single = by_seed(Compaction(s).run() for s in scenes)
+    out = {}
+    for name, order, width in (("b2", scenes, 2), ("b3", scenes[::-1], 3)):
+        results = []
+        before = sum(TRACES.values())
+        Batch(order, width, results.append).run()
+        out[name] = (by_seed(results), sum(TRACES.values()) - before)
+    return single, out
+
+
+def test_batched_runs_equal_single_runs(runs):
+    single, batched = runs
+    results, _ = batched["b2"]
+    assert sorted(results) == [0, 1, 2]
+    for seed, result in results.items():
+        assert_same_run(result, single[seed])
+    assert [results[s].scalars["steps"] for s in (0, 1, 2)] == [1000, 500, 1000]
+
+
+def test_refill_order_and_width_do_not_change_results(runs):
+    _, batched = runs
+    a, _ = batched["b2"]
+    b, _ = batched["b3"]
+    for seed in a:
+        assert_same_run(a[seed], b[seed])
+
+
+def test_one_compilation_per_shape(runs):
+    _, batched = runs
+    for results, traces in batched.values():
+        assert all(r.scalars["neighbor_reallocations"] == 0 for r in results.values())
+        assert traces == 1
+
+
+def test_failing_member_is_isolated(tmp_path, runs):
+    from jaxcompact import packing
+    from jaxcompact.batch import Batch
+
+    single, _ = runs
+    bad = Scene.from_dict({**BASE, "seed": 7})
+    box = packing.box_for(bad.n_particles, bad.initial_void_ratio)
+    positions = packing.random_packing(bad.n_particles, box, seed=7)
+    velocities = np.zeros_like(positions)
+    velocities[0, 0] = 100.0  # d per time unit: one step moves it farther than any skin
+    path = tmp_path / "violent.h5"
+    with h5py.File(path, "w") as fh:
+        d = bad.diameter_m
+        fh["positions"] = positions * d
+        fh["velocities"] = velocities * bad.velocity_unit_m_s
+        fh.attrs["box_m"] = box * d
+    violent = bad.replace(initial_state=str(path))
+    # The good members start from files too, holding exactly their generated packings, so
+    # that all three share one shape (the box of a file-based scene comes from the file).
+    from jaxcompact.simulation import initial_configuration
+
+    members = [violent]
+    for scene in campaign_scenes()[:2]:
+        config = initial_configuration(scene)
+        file = tmp_path / f"good{scene.seed}.h5"
+        with h5py.File(file, "w") as fh:
+            fh["positions"] = config["positions"] * scene.diameter_m
+            fh["velocities"] = config["velocities"] * scene.velocity_unit_m_s
+            fh.attrs["box_m"] = config["box"] * scene.diameter_m
+        members.append(scene.replace(initial_state=str(file)))
+    results = []
+    Batch(members, 3, results.append).run()
+    found = by_seed(results)
+    assert found[7].scalars["status"] == "failed"
+    assert "skin" in found[7].scalars["failure"]
+    for seed in (0, 1):
+        assert found[seed].scalars["status"] == "done"
+        # Wider lists than the single run's only reorder exact zeros in the force sums.
+        assert_same_run(found[seed], single[seed], tol=1e-8)
+
+
+SWEEP = """
+[scene]
+n_particles = 30
+max_steps = {steps}
+series_every = 250
+stationary_window = 500
+[grid]
+sigma_c_mpa = [0.05, 1.0, 10.0]
+pressure_mpa = [0.1, 1.0]
+"""
+
+
+def _sweep_cmd(path, out, *extra):
+    return [sys.executable, "-m", "jaxcompact.cli", "sweep", str(path), "--out", str(out),
+            "--batch", "2", *extra]
+
+
+def _stored(out: Path) -> int:
+    from jaxcompact.store import run_statuses
+
+    try:
+        return len(run_statuses(out))
+    except OSError:
+        return 0
+
+
+def test_killed_sweep_resumes_without_loss_or_duplicates(tmp_path):
+    from jaxcompact.store import read_runs
+
+    sweep = tmp_path / "kill.toml"
+    sweep.write_text(SWEEP.format(steps=2500))
+    out = tmp_path / "kill.h5"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(_sweep_cmd(sweep, out), stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, env=env)
+    try:
+        deadline = time.monotonic() + 300
+        while _stored(out) < 1 and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.2)
+        assert proc.poll() is None, "the sweep ended before it could be killed"
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    before = read_runs(out)  # opens: whatever the kill interrupted, the file is complete
+    assert 1 <= len(before) < 6
+    done = subprocess.run(_sweep_cmd(sweep, out), capture_output=True, text=True, env=env)
+    assert done.returncode == 0, done.stderr
+    assert f"{len(before)} of 6 runs already stored" in done.stderr
+    after = read_runs(out)
+    assert len(after) == 6
+    assert not out.with_name(out.name + ".parts").exists()
+    with h5py.File(out, "r") as fh:
+        assert len(fh["runs"]) == 6
+        assert fh.attrs["schema_version"] == 1
+    for rid, run in before.items():
+        assert after[rid]["attrs"]["void_ratio"] == run["attrs"]["void_ratio"]
+    again = subprocess.run(_sweep_cmd(sweep, out), capture_output=True, text=True, env=env)
+    assert again.returncode == 0 and "6 of 6 runs already stored" in again.stderr
+
+
+def test_dask_executor_stores_what_local_stores(tmp_path):
+    pytest.importorskip("distributed")
+    from jaxcompact.store import read_runs
+    from jaxcompact.sweep import load_sweep, run_campaign
+
+    sweep = tmp_path / "dask.toml"
+    sweep.write_text(SWEEP.format(steps=500).replace("[0.05, 1.0, 10.0]", "[0.05, 10.0]")
+                     .replace("[0.1, 1.0]", "[0.5]"))
+    campaign = load_sweep(sweep)
+    quiet = lambda msg: None  # noqa: E731
+    run_campaign(campaign, tmp_path / "local.h5", batch=2, log=quiet)
+    run_campaign(campaign, tmp_path / "dask.h5", batch=2, executor="dask", workers=1,
+                 log=quiet)
+    local, dask = read_runs(tmp_path / "local.h5"), read_runs(tmp_path / "dask.h5")
+    assert sorted(local) == sorted(dask) and len(local) == 2
+    for rid in local:
+        a, b = local[rid], dask[rid]
+        for key in ("status", "steps", "stop_reason", "Z", "seed", "sigma_c_mpa"):
+            assert a["attrs"][key] == b["attrs"][key]
+        np.testing.assert_allclose(b["series"]["void_ratio"], a["series"]["void_ratio"],
+                                   rtol=0, atol=1e-10)
+        np.testing.assert_allclose(b["profile"]["void_ratio"], a["profile"]["void_ratio"],
+                                   rtol=0, atol=1e-9)
+
+
+def test_batch_axis_is_split_over_two_devices(tmp_path, runs):
+    single, _ = runs
+    script = textwrap.dedent(f"""
+        import numpy as np, jax
+        from jaxcompact.batch import Batch
+        from jaxcompact.scene import Scene
+        assert len(jax.devices()) == 2
+        base = {BASE!r}
+        scenes = [Scene.from_dict({{**base, "sigma_c_mpa": c, "pressure_mpa": p, "seed": s,
+                                   "max_steps": n}})
+                  for c, p, s, n in {POINTS!r}]
+        results = []
+        b = Batch(scenes, 2, results.append)
+        seen = []
+        b.on_chunk = lambda batch: seen.append(len(batch.states.positions.sharding.device_set))
+        b.run()
+        assert min(seen) == 2, seen
+        np.savez({str(tmp_path / "sharded.npz")!r},
+                 **{{str(r.scene.seed): r.final["positions"] for r in results}})
+    """)
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+               JAX_PLATFORMS="cpu")
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          env=env)
+    assert done.returncode == 0, done.stderr[-3000:]
+    sharded = np.load(tmp_path / "sharded.npz")
+    for seed, result in single.items():
+        d = result.scene.diameter_m
+        assert np.max(np.abs(sharded[str(seed)] - result.final["positions"])) / d < 1e-10
+
+
+# --- campaign files and the store (no simulation) ---------------------------------------
+def test_sweep_file_expands_grid_replicas_and_points(tmp_path):
+    from jaxcompact.sweep import load_sweep
+
+    path = tmp_path / "c.toml"
+    path.write_text(textwrap.dedent("""
+        [scene]
+        n_particles = 40
+        seed = 5
+        [grid]
+        sigma_c_mpa = [0.1, 1.0, 10.0]
+        pressure_mpa = [0.01, 1.0]
+        replicas = 2
+        [[point]]
+        sigma_c_mpa = 400.0
+        pressure_mpa = 0.5
+    """))
+    campaign = load_sweep(path, {"max_steps": 10})
+    assert len(campaign.scenes) == (3 * 2 + 1) * 2
+    combos = {(s.sigma_c_mpa, s.pressure_mpa, s.seed) for s in campaign.scenes}
+    assert (10.0, 0.01, 6) in combos and (400.0, 0.5, 5) in combos
+    assert all(s.max_steps == 10 and s.n_particles == 40 for s in campaign.scenes)
+
+
+@pytest.mark.parametrize("text, key", [
+    ("[grid]\nsigma_c_mpa = 1.0\n", "sigma_c_mpa"),
+    ("[grid]\nsigma_cc = [1.0]\n", "sigma_cc"),
+    ("[grid]\nreplicas = 0\n", "replicas"),
+    ("[grid]\npressure_mpa = [0.1, -1.0]\n", "pressure_mpa"),
+    ("[runs]\nx = 1\n", "runs"),
+])
+def test_bad_sweep_files_name_the_key(tmp_path, text, key):
+    from jaxcompact.sweep import load_sweep
+
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(SceneError) as err:
+        load_sweep(path)
+    assert err.value.key == key
+
+
+def test_cli_sweep_rejects_bad_input_without_writing(tmp_path):
+    from jaxcompact.cli import main
+
+    path = tmp_path / "bad.toml"
+    path.write_text("[grid]\npressure_mpa = [0.1, -1.0]\n")
+    assert main(["sweep", str(path), "--out", str(tmp_path / "x.h5")]) == 2
+    good = tmp_path / "good.toml"
+    good.write_text("[scene]\nn_particles = 10\n")
+    assert main(["sweep", str(good), "--out", str(tmp_path / "x.h5"), "--batch", "0"]) == 2
+    assert not (tmp_path / "x.h5").exists()
+
+
+def _fake_result(seed: int, status: str = "done"):
+    from jaxcompact.simulation import Result
+
+    scene = Scene.from_dict({"n_particles": 10, "seed": seed})
+    scalars = {"void_ratio": 1.0 + seed, "status": status, "failure": "", "steps": 3}
+    return Result(scene, scalars, {"step": np.arange(3)}, {"r_over_L": np.ones(2),
+                                                           "void_ratio": np.ones(2)},
+                  {"positions": np.zeros((10, 3)), "box_m": np.ones(3)})
+
+
+def test_store_parts_merge_once_and_lock(tmp_path):
+    from jaxcompact.store import CampaignStore, StoreLocked, read_runs, run_id
+
+    out = tmp_path / "c.h5"
+    store = CampaignStore(out, {"campaign": "t"})
+    store.add(_fake_result(1))
+    store.add(_fake_result(2, "failed"))
+    # Readers see unmerged parts; a second writer is refused.
+    assert len(read_runs(out)) == 2
+    with pytest.raises(StoreLocked):
+        CampaignStore(out)
+    store.close()
+    assert not out.with_name("c.h5.parts").exists()
+    # A part left by a writer killed after its merge but before cleaning up is not
+    # stored twice, and a half-written temporary is discarded.
+    parts = out.with_name("c.h5.parts")
+    parts.mkdir()
+    with h5py.File(out, "r") as src, h5py.File(parts / "dup.h5", "w") as dst:
+        dst.attrs["schema_version"] = 1
+        src.copy(src["runs"], dst, name="runs")
+    (parts / f".{run_id(_fake_result(3).scene)}.tmp-999").write_bytes(b"partial")
+    (tmp_path / ".c.h5.tmp-999").write_bytes(b"partial")
+    with CampaignStore(out) as again:
+        assert again.statuses == {run_id(_fake_result(1).scene): "done",
+                                  run_id(_fake_result(2).scene): "failed"}
+    with h5py.File(out, "r") as fh:
+        assert len(fh["runs"]) == 2
+        assert fh.attrs["campaign"] == "t"
+        # Campaigns store no configurations unless asked.
+        assert "positions" not in fh["runs"][run_id(_fake_result(1).scene)]["final"]
+    assert not list(tmp_path.glob(".c.h5.tmp-*"))
