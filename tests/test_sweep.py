@@ -92,6 +92,19 @@ def test_one_compilation_per_shape(runs):
         assert traces == 1
 
 
+def test_list_overflow_in_a_batch_is_recovered(runs):
+    """A batch whose lists start with no headroom overflows as the box shrinks; it grows
+    them and redoes the steps, so no contact is dropped: the runs match the single ones."""
+    from jaxcompact.batch import Batch
+
+    single, _ = runs
+    results = []
+    Batch(campaign_scenes(), 2, results.append, capacity_multiplier=1.0).run()
+    assert sum(r.scalars["neighbor_reallocations"] for r in results) > 0
+    for result in results:
+        assert_same_run(result, single[result.scene.seed], tol=1e-8)
+
+
 def test_failing_member_is_isolated(tmp_path, runs):
     from jaxcompact import packing
     from jaxcompact.batch import Batch
