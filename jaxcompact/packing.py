@@ -55,6 +55,9 @@ _STEPS_PER_CHUNK = 500
 _STEPS_PER_TEST = 10
 # 20000 steps: a hundred times what loose packings need.
 _MAX_CHUNKS = 40
+#: Capacities of the relaxation's neighbour list are rounded up to multiples of this, so
+#: that packings of different seeds share a few compiled shapes.
+_CAPACITY_BUCKET = 8
 _MAX_REALLOCATIONS = 20
 
 
@@ -319,6 +322,9 @@ def _relaxer(box: tuple, min_gap: float, wall_lo: tuple, wall_hi: tuple):
 
     first_cell_list_fn = []
 
+    def bucket(capacity):
+        return -(-capacity // _CAPACITY_BUCKET) * _CAPACITY_BUCKET
+
     def allocate(pos, extra_capacity=0):
         nbrs = neighbour_fn.allocate(for_list(pos), extra_capacity=extra_capacity)
         # Every allocation builds a new, equivalent cell-list closure, which is
@@ -326,7 +332,17 @@ def _relaxer(box: tuple, min_gap: float, wall_lo: tuple, wall_hi: tuple):
         # on every call even when all shapes match.
         if not first_cell_list_fn:
             first_cell_list_fn.append(nbrs.cell_list_fn)
-        return nbrs.set(cell_list_fn=first_cell_list_fn[0])
+        # The capacities are static too and differ from seed to seed; rounded up to a
+        # few buckets (a function of this configuration alone, so the packing stays a
+        # deterministic function of the seed) they recompile `chunk` only rarely.
+        n = pos.shape[0]
+        width = max(min(bucket(nbrs.max_occupancy), n - 1), nbrs.idx.shape[1])
+        # Padding slots hold the index N, as jax-md's own empty slots do.
+        idx = jnp.pad(nbrs.idx, ((0, 0), (0, width - nbrs.idx.shape[1])), constant_values=n)
+        changes = {"cell_list_fn": first_cell_list_fn[0], "max_occupancy": width, "idx": idx}
+        if nbrs.cell_list_capacity is not None:
+            changes["cell_list_capacity"] = bucket(nbrs.cell_list_capacity)
+        return nbrs.set(**changes)
 
     init = jax.jit(init_fn)
     return allocate, init, chunk
