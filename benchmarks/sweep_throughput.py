@@ -2,7 +2,8 @@
 the gain of refilling finished slots, and (optionally) the Dask executor.
 
     python benchmarks/sweep_throughput.py [--n 500] [--steps 3000] [--batches 1 4 16 64]
-        [--dtype float64] [--refill-runs 16] [--dask-workers 2] [--skip-refill]
+        [--dtype float64] [--refill-runs 16] [--skip-refill]
+        [--dask-workers 2 --dask-batch 8]
 
 Every run is a real compaction of the grid centre with its own seed and sigma_c (so the
 members differ), stop_ratio = 0 and a fixed step count, so runs per hour are comparable
@@ -82,24 +83,25 @@ def refill_table(args) -> None:
 def dask_table(args) -> None:
     from jaxcompact.sweep import _dask_client, run_batch
 
-    count = 4 * args.dask_workers
+    width = args.dask_batch
+    count = max(4, width) * args.dask_workers
     client, cluster = _dask_client(None, args.dask_workers)
     try:
-        warm = client.map(run_batch, [scenes(1, args.n, 10, args.dtype, offset=30_000 + k)
-                                      for k in range(args.dask_workers)], [1] * args.dask_workers,
-                          pure=False)
+        warm = client.map(run_batch, [scenes(width, args.n, 10, args.dtype, offset=30_000 + k)
+                                      for k in range(args.dask_workers)],
+                          [width] * args.dask_workers, pure=False)
         client.gather(warm)  # each worker compiles once
         pieces = [scenes(count, args.n, args.steps, args.dtype)[k::args.dask_workers]
                   for k in range(args.dask_workers)]
         started = time.perf_counter()
-        results = client.gather(client.map(run_batch, pieces, [1] * args.dask_workers,
+        results = client.gather(client.map(run_batch, pieces, [width] * args.dask_workers,
                                            pure=False))
         elapsed = time.perf_counter() - started
     finally:
         client.close()
         cluster.close()
     steps = sum(r.scalars["steps"] for piece in results for r in piece)
-    print(f"\ndask LocalCluster, {args.dask_workers} one-thread workers, B = 1: {count} runs "
+    print(f"\ndask LocalCluster, {args.dask_workers} one-thread workers, B = {width}: {count} runs "
           f"in {elapsed:.1f} s = {3600 * count / elapsed:.0f} runs/h, "
           f"{steps * args.n / elapsed / 1e6:.3f} M particle-steps/s")
 
@@ -114,6 +116,7 @@ def main() -> None:
     parser.add_argument("--refill-width", type=int, default=4)
     parser.add_argument("--skip-refill", action="store_true")
     parser.add_argument("--dask-workers", type=int, default=0)
+    parser.add_argument("--dask-batch", type=int, default=1)
     args = parser.parse_args()
     import jax
 
