@@ -105,6 +105,41 @@ def _ids(campaign):
     return [run_id(scene) for scene in campaign.scenes]
 
 
+def cmd_sensitivity(args) -> int:
+    import json
+
+    scene = load_scene(args.scene, _overrides(args.set))
+    steps = args.steps
+    if steps < 1:
+        raise SceneError("--steps", f"must be >= 1, got {steps}")
+    if args.json and not Path(args.json).parent.exists():
+        raise SceneError("--json", f"directory {Path(args.json).parent} does not exist")
+    from .sensitivity import PARAMETERS, VALIDITY_STEPS, sensitivity
+
+    wrt = args.wrt or ["sigma_e"]
+    for name in wrt:
+        if name not in PARAMETERS:
+            raise SceneError("--wrt", f"must be one of {', '.join(PARAMETERS)}, got {name!r}")
+    if steps > VALIDITY_STEPS:
+        print(f"warning: beyond about {VALIDITY_STEPS} steps pathwise derivatives of a "
+              "compaction are dominated by contact switching and chaos (docs/sensitivity.md)",
+              file=sys.stderr)
+    print(f"jaxcompact sensitivity: N = {scene.n_particles}, {steps} steps, {args.mode} mode, "
+          f"d/d ln of {', '.join(wrt)}", file=sys.stderr)
+    result = sensitivity(scene, wrt, steps, args.mode)
+    out = result.to_json()
+    print(f"void ratio after {steps} steps: {out['void_ratio']:.10g}")
+    for name in result.wrt:
+        print(f"  d e / d ln {name:<9s} = {out['derivative'][name]: .6e}   "
+              f"d phi / d ln {name:<9s} = {out['derivative_packing_fraction'][name]: .6e}")
+    print(f"cost {out['cost_vs_forward']:.2f} x a forward run ({out['derivative_s']:.3g} s), "
+          f"peak memory {out['peak_memory_mb']:.1f} MB (forward {out['forward_memory_mb']:.1f})")
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=2) + "\n")
+        print(f"written     {args.json}")
+    return 0
+
+
 def cmd_show(args) -> int:
     from .store import read_runs
 
@@ -179,6 +214,29 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                        help="override a scene key at every point (TOML literal), may repeat")
     sweep.set_defaults(func=cmd_sweep)
+    sens = sub.add_parser(
+        "sensitivity", help="derivatives of the void ratio with respect to ln parameters",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Differentiate the void ratio (and packing fraction) after exactly "
+                    "--steps steps with respect to the log of sigma_e, sigma_c or the "
+                    "pressure, through the compiled simulation (forward: jax.jvp, memory "
+                    "as a forward run; reverse: jax.grad through a checkpointed scan, memory "
+                    "~ sqrt(steps)). Physical inputs other than the named parameter are held "
+                    "fixed, so the result equals the central difference of two "
+                    "'jaxcompact run's with max_steps = STEPS and stop_ratio = 0. Exit code "
+                    "2: bad input.",
+        epilog="Scene keys:\n" + SCENE_HELP)
+    sens.add_argument("scene", help="scene TOML file")
+    sens.add_argument("--wrt", action="append", default=[],
+                      help="sigma_e (default), sigma_c or pressure; may repeat")
+    sens.add_argument("--steps", type=int, default=1000, help="horizon in steps (default 1000)")
+    sens.add_argument("--mode", choices=("forward", "reverse"), default="forward")
+    sens.add_argument("--json", default=None, metavar="OUT.json",
+                      help="write the result (keys wrt, steps, mode, void_ratio, derivative, "
+                           "cost_vs_forward, peak_memory_mb, ...)")
+    sens.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                      help="override a scene key (TOML literal), may repeat")
+    sens.set_defaults(func=cmd_sensitivity)
     show = sub.add_parser("show", help="print a table of the runs in an HDF5 file")
     show.add_argument("file")
     show.set_defaults(func=cmd_show)

@@ -1,0 +1,275 @@
+"""Derivatives of a compaction's outcome with respect to the log of material parameters,
+through the compiled simulation (forward mode ``jax.jvp`` or reverse mode ``jax.grad``).
+
+The differentiated path is a fixed number of steps K in a ``lax.scan`` (the stop tests
+and the host logic stay outside it).  The neighbour list is rebuilt inside the scan with
+the same skin test as the production integrator, through ``lax.cond`` (a single system,
+so the cond really branches).  Reverse mode checkpoints twice: the scan runs over blocks
+of about sqrt(K) steps and each block is recomputed in the backward pass, so memory grows
+as sqrt(K) carries instead of K.
+
+Parameters are physical: the derivative with respect to ln sigma_e holds sigma_c, p, the
+kinetic pressure and the initial physical positions and velocities fixed.  In reduced
+units (k_n = 1) that is f_c = sigma_c/sigma_e, p/sigma_e and initial velocities scaled as
+sigma_e^(-1/2), at a fixed number of steps of fixed reduced dt, i.e. exactly what the
+finite difference of two ``jaxcompact run``s with ``max_steps = K, stop_ratio = 0`` gives.
+
+Pathwise derivatives of a long compaction are not meaningful (contact switching and
+chaos): see docs/sensitivity.md for the measured horizon and the ensemble estimator.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from .scene import Scene, SceneError
+
+#: Parameters one can differentiate by, with the exponents of (sigma_c, p, sigma_e) in the
+#: reduced f_c and pressure and of sigma_e in the initial reduced velocities.
+PARAMETERS = ("sigma_c", "pressure", "sigma_e")
+#: Horizon (steps) beyond which the CLI warns that pathwise derivatives lose meaning;
+#: measured in docs/sensitivity.md.
+VALIDITY_STEPS = 2000
+
+
+def _jax():
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    return jax
+
+
+@dataclasses.dataclass
+class Sensitivity:
+    wrt: list[str]
+    steps: int
+    mode: str
+    values: dict[str, float]
+    derivatives: dict[str, dict[str, float]]  # observable -> parameter -> d obs / d ln param
+    forward_s: float
+    derivative_s: float
+    compile_s: float
+    peak_memory_mb: float
+    forward_memory_mb: float
+    rebuilds: int
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "wrt": self.wrt,
+            "steps": self.steps,
+            "mode": self.mode,
+            "void_ratio": self.values["void_ratio"],
+            "derivative": self.derivatives["void_ratio"],
+            "packing_fraction": self.values["packing_fraction"],
+            "derivative_packing_fraction": self.derivatives["packing_fraction"],
+            "Z": self.values["Z"],
+            # Z counts contacts: piecewise constant, so its pathwise derivative is zero
+            # wherever it exists (an ensemble estimate is in docs/sensitivity.md).
+            "derivative_Z": {p: 0.0 for p in self.wrt},
+            "cost_vs_forward": self.derivative_s / self.forward_s,
+            "forward_s": self.forward_s,
+            "derivative_s": self.derivative_s,
+            "compile_s": self.compile_s,
+            "peak_memory_mb": self.peak_memory_mb,
+            "forward_memory_mb": self.forward_memory_mb,
+            "neighbor_rebuilds": self.rebuilds,
+        }
+
+
+def void_ratio_of(state, n: int):
+    import jax.numpy as jnp
+
+    lengths = state.walls[3:] - state.walls[:3]
+    return jnp.prod(lengths) / (n * math.pi / 6.0) - 1.0
+
+
+class Differentiable:
+    """A scene's initial state and the pure map (log-scales of parameters) -> final state
+    after exactly ``steps`` steps."""
+
+    def __init__(self, scene: Scene, steps: int, configuration=None,
+                 capacity_multiplier: float = 2.0):
+        from .simulation import Compaction
+
+        if steps < 1:
+            raise SceneError("--steps", f"must be >= 1, got {steps}")
+        self.jax = _jax()
+        self.scene = scene
+        self.steps = steps
+        self.capacity_multiplier = capacity_multiplier
+        self.compaction = Compaction(scene, configuration=configuration,
+                                     capacity_multiplier=capacity_multiplier)
+        self.block = max(1, math.isqrt(steps))
+
+    def _initial(self, log_scales):
+        """State and params with (sigma_c, p, sigma_e) multiplied by exp(log_scales)."""
+        import jax.numpy as jnp
+
+        from .integrate import compute_forces, kinetic_energy, rotational_energy
+
+        c = self.compaction
+        sc, sp, se = (jnp.exp(x) for x in log_scales)
+        params = c.params._replace(fc=c.params.fc * sc / se,
+                                   pressure=c.params.pressure * sp / se)
+        state = c.state._replace(velocities=c.state.velocities * se ** -0.5)
+        state = compute_forces(state, c.neighbors.idx, params, c.physics)
+        state = state._replace(kinetic=kinetic_energy(state, params, c.physics),
+                               rotational=rotational_energy(state, c.physics))
+        return state, params
+
+    def final(self, log_scales, remat: bool = False, trajectory: bool = False):
+        """(final state, overflow, too_fast, rebuilds) after ``steps`` steps; with
+        ``trajectory`` also the void ratio after every step, shape (steps,)."""
+        jax = self.jax
+        import jax.numpy as jnp
+        from jax import lax
+
+        from .integrate import next_drift_exceeds, rebuild, step
+
+        c = self.compaction
+        physics, skin = c.physics, c.skin
+        state, params = self._initial(log_scales)
+
+        def one(carry, _):
+            s, nbrs, overflow, too_fast, rebuilds = carry
+            need = next_drift_exceeds(s, params, physics, 0.5 * skin)
+
+            def fresh(args):
+                t, n = args
+                t, n, failed = rebuild(t, n, skin)
+                return t, n, failed
+
+            s, nbrs, failed = lax.cond(need, fresh, lambda a: (a[0], a[1], jnp.asarray(False)),
+                                       (s, nbrs))
+            too_fast = too_fast | (need & next_drift_exceeds(s, params, physics, 0.5 * skin))
+            s = step(s, nbrs.idx, params, physics)
+            out = void_ratio_of(s, s.positions.shape[0]) if trajectory else None
+            return (s, nbrs, overflow | failed, too_fast, rebuilds + need.astype(jnp.int32)), out
+
+        body = jax.checkpoint(one) if remat else one
+
+        def run(carry, length):
+            return lax.scan(body, carry, None, length=length)[0]
+
+        carry = (state, c.neighbors, jnp.asarray(False), jnp.asarray(False),
+                 jnp.asarray(0, jnp.int32))
+        if trajectory:
+            carry, history = lax.scan(body, carry, None, length=self.steps)
+            s, _, overflow, too_fast, rebuilds = carry
+            return s, overflow, too_fast, rebuilds, history
+        if not remat:
+            carry = run(carry, self.steps)
+        else:
+            blocks, rest = divmod(self.steps, self.block)
+            block_fn = jax.checkpoint(lambda cr: run(cr, self.block))
+            carry = lax.scan(lambda cr, _: (block_fn(cr), None), carry, None,
+                             length=blocks)[0]
+            if rest:
+                carry = jax.checkpoint(lambda cr: run(cr, rest))(carry)
+        s, _, overflow, too_fast, rebuilds = carry
+        return s, overflow, too_fast, rebuilds
+
+
+def _observables(state, n):
+    e = void_ratio_of(state, n)
+    return {"void_ratio": e, "packing_fraction": 1.0 / (1.0 + e)}
+
+
+def _memory_mb(compiled) -> float:
+    stats = compiled.memory_analysis()
+    if stats is None:
+        return float("nan")
+    total = (stats.temp_size_in_bytes + stats.argument_size_in_bytes
+             + stats.output_size_in_bytes)
+    return total / 2**20
+
+
+def sensitivity(scene: Scene, wrt: list[str], steps: int, mode: str = "forward",
+                configuration=None, observable: Callable | None = None) -> Sensitivity:
+    """d(observable)/d ln(param) after exactly ``steps`` steps of ``scene``.
+
+    ``observable(state) -> dict of scalars`` replaces the default (void ratio, packing
+    fraction); ``configuration`` (reduced units) replaces the scene's packing.
+    """
+    for name in wrt:
+        if name not in PARAMETERS:
+            raise SceneError("--wrt", f"must be one of {', '.join(PARAMETERS)}, got {name!r}")
+    if not wrt:
+        raise SceneError("--wrt", "name at least one parameter")
+    if mode not in ("forward", "reverse"):
+        raise SceneError("--mode", f'must be "forward" or "reverse", got {mode!r}')
+    wrt = list(dict.fromkeys(wrt))
+    if "sigma_c" in wrt and scene.sigma_c_mpa == 0:
+        raise SceneError("--wrt", "sigma_c = 0 has no logarithm (adhesion is switched off)")
+    multiplier = 2.0
+    while True:
+        model = Differentiable(scene, steps, configuration, capacity_multiplier=multiplier)
+        out = _run(model, wrt, mode, observable)
+        if out is not None:
+            return out
+        multiplier *= 1.5  # a rebuild overflowed: redo with more room
+
+
+def _run(model: Differentiable, wrt, mode, observable):
+    jax = model.jax
+    import jax.numpy as jnp
+
+    n = model.scene.n_particles
+    index = [PARAMETERS.index(p) for p in wrt]
+    observe = observable or (lambda s: _observables(s, n))
+    dtype = model.compaction.dtype
+
+    def scales(x):
+        full = jnp.zeros(3, dtype)
+        return full.at[jnp.asarray(index)].set(x)
+
+    def outcome(x, remat=False):
+        s, overflow, too_fast, rebuilds = model.final(scales(x), remat=remat)
+        return observe(s), (overflow, too_fast, rebuilds, s)
+
+    x0 = jnp.zeros(len(index), dtype)
+    t0 = time.perf_counter()
+    forward = jax.jit(lambda x: outcome(x)).lower(x0).compile()
+    if mode == "forward":
+        derivative = jax.jit(lambda x: jax.jacfwd(lambda y: outcome(y), has_aux=True)(x))
+    else:
+        derivative = jax.jit(lambda x: jax.jacrev(lambda y: outcome(y, remat=True),
+                                                  has_aux=True)(x))
+    derivative = derivative.lower(x0).compile()
+    compile_s = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    values, (overflow, too_fast, rebuilds, final) = forward(x0)
+    jax.block_until_ready(values)
+    forward_s = time.perf_counter() - t0
+    if bool(overflow):
+        return None
+    if bool(too_fast):
+        raise RuntimeError("a particle moved more than skin/2 in one step: raise 'skin' or "
+                           "lower 'dt_factor'")
+    t0 = time.perf_counter()
+    jac, _ = derivative(x0)
+    jax.block_until_ready(jac)
+    derivative_s = time.perf_counter() - t0
+
+    values = {k: float(v) for k, v in values.items()}
+    values["Z"] = _coordination(np.asarray(final.positions, np.float64))
+    derivatives = {k: {p: float(np.asarray(v)[i]) for i, p in enumerate(wrt)}
+                   for k, v in jac.items()}
+    return Sensitivity(list(wrt), model.steps, mode, values, derivatives, forward_s,
+                       derivative_s, compile_s, _memory_mb(derivative), _memory_mb(forward),
+                       int(rebuilds))
+
+
+def _coordination(positions: np.ndarray) -> float:
+    """Z = 2 N_c / N over every overlapping pair (a k-d tree on the host, once)."""
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(positions).query_pairs(r=1.0, output_type="ndarray")
+    return 2.0 * len(pairs) / len(positions)
