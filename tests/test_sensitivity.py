@@ -89,53 +89,58 @@ def test_derivatives_match_central_differences_of_real_runs(packed, both_modes):
         assert abs(ad) > 1e-9  # a derivative that is really there
 
 
-# --- a wall impact: the exit speed has a closed form ------------------------------------
+# --- a wall impact: the overlap during contact has a closed form -------------------------
+# The sphere starts touching the wall, moving in, and the horizon ends before it leaves:
+# no contact opens or closes, so the pathwise derivative is the true one.  (Across an
+# exit the adhesive force jumps by f_c, and the pathwise derivative of the exit speed
+# misses the jump's share, at any dt: see docs/sensitivity.md.)
 ALPHA = 0.25
 FC = 0.01
-GAP0 = 1e-3
 DT_FACTOR = 0.005
+WRT_IMPACT = ["sigma_c", "sigma_e"]
 
 
-def simulated_exit(v0: float, dt_factor: float):
+def simulated_gap(v0: float, dt_factor: float, horizon: float):
     from jaxcompact.sensitivity import sensitivity
 
-    positions = [[0.5 + GAP0, 5.0, 5.0], [7.0, 5.0, 5.0]]
+    positions = [[0.5 - 1e-12, 5.0, 5.0], [7.0, 5.0, 5.0]]
     velocities = [[-v0, 0.0, 0.0], [0.0, 0.0, 0.0]]
     sim = make_compaction(positions, velocities, [10.0, 10.0, 10.0], friction=0.0,
                           alpha_n=ALPHA, dt_factor=dt_factor, sigma_c_mpa=FC * 1.0e4)
-    outcome = analytic.wall_impact(v0, FC, ALPHA)
-    dt = float(sim.params.dt)
-    steps = int(1.2 * (GAP0 / v0 + outcome["exit_time"]) / dt)
+    steps = int(round(horizon / float(sim.params.dt)))
     config = {"positions": np.asarray(positions), "velocities": np.asarray(velocities),
               "spins": np.zeros((2, 3)), "box": np.array([10.0, 10.0, 10.0])}
-    return sensitivity(sim.scene, ["sigma_c", "sigma_e"], steps, "forward",
-                       configuration=config,
-                       observable=lambda s: {"exit_velocity": s.velocities[0, 0]})
+    result = sensitivity(sim.scene, WRT_IMPACT, steps, "forward", configuration=config,
+                         observable=lambda s: {"gap": s.positions[0, 0] - 0.5})
+    return result, steps * float(sim.params.dt)
 
 
-def analytic_exit(v0: float, log_sc: float = 0.0, log_se: float = 0.0) -> float:
-    """Reduced exit velocity with sigma_c and sigma_e scaled (physical v0 fixed)."""
-    v = v0 * math.exp(-0.5 * log_se)
-    fc = FC * math.exp(log_sc - log_se)
-    return analytic.wall_impact(v, fc, ALPHA)["exit_speed"]
+def closed_form_gap(t: float, v0: float, log_sc: float = 0.0, log_se: float = 0.0) -> float:
+    """Reduced gap at reduced time t with sigma_c, sigma_e scaled (physical v0 fixed)."""
+    return float(analytic.wall_gap(t, v0 * math.exp(-0.5 * log_se),
+                                   FC * math.exp(log_sc - log_se), ALPHA))
 
 
-@pytest.mark.parametrize("ratio", [1.5, 3.0])
-def test_wall_impact_exit_speed_derivatives_match_the_closed_form(ratio):
+@pytest.mark.parametrize("ratio", [0.5, 3.0])  # sticking and rebounding impacts
+def test_overlap_derivatives_match_the_closed_form(ratio):
     v0 = ratio * analytic.critical_velocity(FC, ALPHA)
+    t_min, _ = analytic._extremum_times(v0, FC, ALPHA)
     h = 1e-6
-    exact = {"sigma_c": (analytic_exit(v0, h, 0) - analytic_exit(v0, -h, 0)) / (2 * h),
-             "sigma_e": (analytic_exit(v0, 0, h) - analytic_exit(v0, 0, -h)) / (2 * h)}
-    errors = {}
+    errors = []
     for dt_factor in (DT_FACTOR, DT_FACTOR / 2):
-        result = simulated_exit(v0, dt_factor)
-        assert result.values["exit_velocity"] == pytest.approx(analytic_exit(v0), rel=5e-3)
-        errors[dt_factor] = {name: abs(result.derivatives["exit_velocity"][name] - exact[name])
-                             / abs(exact[name]) for name in exact}
-    for name in exact:
-        # First order in dt (half-step damping, like the value itself), and small.
-        assert errors[DT_FACTOR][name] < 2e-2
-        assert errors[DT_FACTOR / 2][name] < 0.7 * errors[DT_FACTOR][name]
+        result, t = simulated_gap(v0, dt_factor, 0.8 * t_min)
+        exact = {
+            "sigma_c": (closed_form_gap(t, v0, h, 0) - closed_form_gap(t, v0, -h, 0)) / (2 * h),
+            "sigma_e": (closed_form_gap(t, v0, 0, h) - closed_form_gap(t, v0, 0, -h)) / (2 * h),
+        }
+        depth = abs(closed_form_gap(t, v0))
+        assert result.values["gap"] == pytest.approx(closed_form_gap(t, v0), rel=5e-3)
+        errors.append({k: abs(result.derivatives["gap"][k] - exact[k]) / depth for k in exact})
+        for k in exact:
+            assert abs(exact[k]) > 0.05 * depth  # the parameter matters
+    for k in WRT_IMPACT:
+        assert errors[0][k] < 5e-3, (k, errors)
+        assert errors[1][k] < 0.7 * errors[0][k], (k, errors)  # the dt error, shrinking
 
 
 def test_cli_sensitivity_writes_the_json_keys(tmp_path):
