@@ -35,7 +35,7 @@ from .scene import Scene, SceneError
 PARAMETERS = ("sigma_c", "pressure", "sigma_e")
 #: Horizon (steps) beyond which the CLI warns that pathwise derivatives lose meaning;
 #: measured in docs/sensitivity.md.
-VALIDITY_STEPS = 2000
+VALIDITY_STEPS = 1000
 
 
 def _jax():
@@ -273,3 +273,61 @@ def _coordination(positions: np.ndarray) -> float:
 
     pairs = cKDTree(positions).query_pairs(r=1.0, output_type="ndarray")
     return 2.0 * len(pairs) / len(positions)
+
+
+@dataclasses.dataclass
+class EnsembleSlope:
+    wrt: str
+    h: float
+    seeds: list[int]
+    slopes: list[float]        # per seed: (e(+h) - e(-h)) / 2h, the same seed on both sides
+    mean: float
+    stderr: float
+    void_ratio: float          # mean over seeds and both sides
+    converged: int             # runs (of 2 x seeds) that met their stop rule
+
+    def to_json(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def ensemble_slope(scene: Scene, wrt: str, h: float = 0.1, seeds: int = 8,
+                   batch: int = 16) -> EnsembleSlope:
+    """d E[e] / d ln(param) of full compactions (to their stop rules): the mean over seeds of
+    central differences at a finite step h, each seed run on both sides (common random
+    numbers, so the packing-to-packing scatter cancels in each difference).  All 2 x seeds
+    runs go through one refilled batch.
+
+    Pathwise derivatives of a full compaction are dominated by contact switching and chaos;
+    this estimator differentiates the expectation instead, at the resolution h (a slope
+    over a factor exp(2h) in the parameter), with a standard error from the seeds.
+    """
+    from .batch import Batch
+
+    if wrt not in PARAMETERS:
+        raise SceneError("--wrt", f"must be one of {', '.join(PARAMETERS)}, got {wrt!r}")
+    if not h > 0:
+        raise SceneError("h", f"must be > 0, got {h}")
+    if seeds < 2:
+        raise SceneError("seeds", f"needs at least 2 seeds for an error bar, got {seeds}")
+    key = {"sigma_c": "sigma_c_mpa", "pressure": "pressure_mpa", "sigma_e": "sigma_e_mpa"}[wrt]
+    value = getattr(scene, key)
+    if value <= 0:
+        raise SceneError("--wrt", f"{key} = {value} has no logarithm")
+    scenes = []
+    for k in range(seeds):
+        for sign in (1, -1):
+            scenes.append(scene.replace(seed=scene.seed + k,
+                                        **{key: value * math.exp(sign * h)}))
+    results = {}
+    Batch(scenes, batch, lambda r: results.__setitem__(
+        (r.scene.seed, getattr(r.scene, key) > value), r)).run()
+    slopes = []
+    for k in range(seeds):
+        seed = scene.seed + k
+        plus, minus = results[(seed, True)], results[(seed, False)]
+        slopes.append((plus.scalars["void_ratio"] - minus.scalars["void_ratio"]) / (2 * h))
+    arr = np.asarray(slopes)
+    return EnsembleSlope(wrt, h, [scene.seed + k for k in range(seeds)], slopes,
+                         float(arr.mean()), float(arr.std(ddof=1) / math.sqrt(len(arr))),
+                         float(np.mean([r.scalars["void_ratio"] for r in results.values()])),
+                         int(sum(bool(r.scalars["converged"]) for r in results.values())))

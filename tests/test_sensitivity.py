@@ -166,3 +166,18 @@ def test_sigma_c_zero_has_no_log_derivative():
 
     with pytest.raises(SceneError):
         sensitivity(Scene.from_dict({"n_particles": 4, "sigma_c_mpa": 0.0}), ["sigma_c"], 5)
+
+
+def test_ensemble_slope_is_the_mean_of_paired_differences():
+    from jaxcompact.sensitivity import ensemble_slope
+    from jaxcompact.simulation import Compaction
+
+    scene = Scene.from_dict({"n_particles": 20, "sigma_c_mpa": 1.0, "pressure_mpa": 1.0,
+                             "seed": 2, "stop_ratio": 0.0, "max_steps": 400})
+    out = ensemble_slope(scene, "pressure", h=0.2, seeds=2, batch=4)
+    for seed, slope in zip(out.seeds, out.slopes, strict=True):
+        e = [Compaction(scene.replace(seed=seed, pressure_mpa=math.exp(s * 0.2))).run()
+             .scalars["void_ratio"] for s in (1, -1)]
+        assert slope == pytest.approx((e[0] - e[1]) / 0.4, rel=1e-9, abs=1e-12)
+    assert out.mean == pytest.approx(np.mean(out.slopes))
+    assert out.slopes[0] < 0 and out.slopes[1] < 0  # more pressure, denser
