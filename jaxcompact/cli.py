@@ -157,6 +157,10 @@ def cmd_show(args) -> int:
     return 0
 
 
+def _add_set(parser: argparse.ArgumentParser, text: str) -> None:
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=text)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="jaxcompact",
@@ -174,8 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="Scene keys:\n" + SCENE_HELP)
     run.add_argument("scene", help="scene TOML file")
     run.add_argument("--out", required=True, help="HDF5 file to write (replaced atomically)")
-    run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                     help="override a scene key (TOML literal), may repeat")
+    _add_set(run, "override a scene key (TOML literal), may repeat")
     run.set_defaults(func=cmd_run)
     sweep = sub.add_parser(
         "sweep", help="run (or resume) a campaign and write CAMPAIGN.h5",
@@ -211,8 +214,7 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--time-limit", type=float, default=None, metavar="HOURS",
                        help="start no new run after this many hours (runs in flight "
                             "finish); rerun to resume")
-    sweep.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                       help="override a scene key at every point (TOML literal), may repeat")
+    _add_set(sweep, "override a scene key at every point (TOML literal), may repeat")
     sweep.set_defaults(func=cmd_sweep)
     sens = sub.add_parser(
         "sensitivity", help="derivatives of the void ratio with respect to ln parameters",
@@ -234,8 +236,7 @@ def build_parser() -> argparse.ArgumentParser:
     sens.add_argument("--json", default=None, metavar="OUT.json",
                       help="write the result (keys wrt, steps, mode, void_ratio, derivative, "
                            "cost_vs_forward, peak_memory_mb, ...)")
-    sens.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                      help="override a scene key (TOML literal), may repeat")
+    _add_set(sens, "override a scene key (TOML literal), may repeat")
     sens.set_defaults(func=cmd_sensitivity)
     show = sub.add_parser("show", help="print a table of the runs in an HDF5 file")
     show.add_argument("file")
