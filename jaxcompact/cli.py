@@ -147,13 +147,23 @@ def cmd_show(args) -> int:
     cols = ["sigma_c_mpa", "pressure_mpa", "sigma_e_mpa", "n_particles", "status", "converged",
             "steps", "void_ratio", "Z", "Z_plus", "Z_minus", "beta_plus", "beta_minus"]
     print("run_id            " + " ".join(f"{c:>12s}" for c in cols))
-    for rid, run in sorted(runs.items()):
+
+    def order(item):
+        attrs = item[1]["attrs"]
+        return tuple(attrs.get(k, 0) for k in ("n_particles", "sigma_c_mpa", "pressure_mpa",
+                                                "sigma_e_mpa", "seed")) + (item[0],)
+
+    for rid, run in sorted(runs.items(), key=order):
         attrs = run["attrs"]
         cells = []
         for c in cols:
             v = attrs.get(c, "")
             cells.append(f"{v:>12.5g}" if isinstance(v, float) else f"{str(v):>12s}")
         print(f"{rid:<18s}" + " ".join(cells))
+    statuses = [run["attrs"].get("status") for run in runs.values()]
+    converged = sum(bool(run["attrs"].get("converged")) for run in runs.values())
+    print(f"{len(runs)} runs: {statuses.count('done')} done ({converged} converged), "
+          f"{statuses.count('failed')} failed")
     return 0
 
 
