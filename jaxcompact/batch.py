@@ -132,7 +132,6 @@ class Batch:
         self.particle_steps = 0
         self.finished = 0
         self.failed = 0
-        self.compilations = 0
         self._make_fns = make_neighbor_fns
         self._make_advance = make_batched_advance
         self.neighbor_fns = None

@@ -192,10 +192,14 @@ def test_killed_sweep_resumes_without_loss_or_duplicates(tmp_path):
         if proc.poll() is None:
             proc.kill()
     before = read_runs(out)  # opens: whatever the kill interrupted, the file is complete
+    # At least one run was stored before the kill and at least one was still in flight
+    # (the loop above can time out with none, and a slow kill can come after the last).
     assert 1 <= len(before) < 6
     done = subprocess.run(_sweep_cmd(sweep, out), capture_output=True, text=True, env=env)
     assert done.returncode == 0, done.stderr
     assert f"{len(before)} of 6 runs already stored" in done.stderr
+    # The rerun ran exactly the runs the kill left pending, no more.
+    assert f"({6 - len(before)} run now," in done.stdout
     after = read_runs(out)
     assert len(after) == 6
     assert not out.with_name(out.name + ".parts").exists()
