@@ -7,6 +7,7 @@ second with a message that names the key, and nothing is written.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -167,6 +168,95 @@ def cmd_show(args) -> int:
     return 0
 
 
+def _analyse(args):
+    from .scaling import analyse
+    from .store import read_runs
+
+    if args.bootstrap < 20:
+        raise SceneError("--bootstrap", f"must be >= 20, got {args.bootstrap}")
+    if not args.p_ref > 0:
+        raise SceneError("--p-ref", f"must be a positive pressure in MPa, got {args.p_ref}")
+    runs = read_runs(args.file)
+    if not runs:
+        raise ValueError(f"{args.file} holds no runs")
+    return runs, analyse(runs, p_ref_mpa=args.p_ref, include_unconverged=args.include_unconverged,
+                         bootstrap=args.bootstrap)
+
+
+def _finite(value):
+    """JSON has no NaN: undefined numbers are written as null."""
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def _ci(entry) -> str:
+    return f"{entry['value']:.4g}  [{entry['ci_low']:.4g}, {entry['ci_high']:.4g}]"
+
+
+def cmd_fit(args) -> int:
+    import json
+
+    _, analysis = _analyse(args)
+    out = _finite(analysis.to_json())
+    level = f"{100 * analysis.settings['level']:g} %"
+    print(f"{out['n_runs']} runs, {out['n_used']} used in the fits; flagged: "
+          + (", ".join(f"{k} {v}" for k, v in out["flag_counts"].items()) or "none"))
+    if analysis.e_min is not None:
+        e = analysis.e_min
+        print(f"e_min       {e['value']:.4g}  [{e['ci_low']:.4g}, {e['ci_high']:.4g}]  "
+              f"({e['n']} runs with eta* <= {e['eta_star_max']:.3g})")
+    if analysis.e_max_fit is not None:
+        law = analysis.to_json()["e_max_law"]
+        print(f"e_max law   p_ref = {law['p_ref_mpa']:g} MPa   delta_e = {_ci(law['delta_e'])}"
+              f"   C = {_ci(law['C'])}")
+    if analysis.master is not None:
+        m = analysis.master.to_json()
+        print(f"master curve ({m['n_points']} runs, R^2 in ln s = {m['r2_log_s']:.3f}, "
+              f"{level} bootstrap CIs)")
+        for key in ("A", "alpha", "beta", "eta_star_m", "s_m"):
+            print(f"  {key:<11s} {_ci(m[key])}")
+    for name, entry in analysis.collapse.items():
+        print(f"collapse    {name:<42s} {entry['value']:.3f}  (n = {entry['n']})")
+    for note in analysis.notes:
+        print(f"note: {note}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=2) + "\n")
+        print(f"written     {args.json}")
+    return 0
+
+
+def cmd_figures(args) -> int:
+    from .figures import make_figures
+
+    formats = tuple(f.strip() for f in args.formats.split(",") if f.strip())
+    for fmt in formats:
+        if fmt not in ("png", "pdf", "svg"):
+            raise SceneError("--formats", f"png, pdf or svg, got {fmt!r}")
+    runs, analysis = _analyse(args)
+    files, notices = make_figures(runs, analysis, args.out, formats)
+    for notice in notices:
+        print(f"notice: {notice}", file=sys.stderr)
+    print(f"{len(files)} files written in {args.out}")
+    return 0
+
+
+def cmd_export(args) -> int:
+    from .export import export_vtk
+
+    try:
+        files = export_vtk(args.file, args.vtk, run_id=args.run)
+    except KeyError as err:
+        raise ValueError(err.args[0]) from None
+    for name in files:
+        print(f"written     {name}")
+    return 0
+
+
 def _add_set(parser: argparse.ArgumentParser, text: str) -> None:
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=text)
 
@@ -248,6 +338,42 @@ def build_parser() -> argparse.ArgumentParser:
                            "cost_vs_forward, peak_memory_mb, ...)")
     _add_set(sens, "override a scene key (TOML literal), may repeat")
     sens.set_defaults(func=cmd_sensitivity)
+    for name, text, func in (
+            ("fit", "fit e_min, the e_max law and the master curve; collapse metrics",
+             cmd_fit),
+            ("figures", "draw the reference study's figures from a campaign file",
+             cmd_figures)):
+        cmd = sub.add_parser(name, help=text, description=text + " (SPEC 6; flagged runs "
+                             "are shown, never used in fits: failed, not converged, "
+                             "sigma_c/sigma_e > 0.05, e_r outside (0, 1)). Exit code 2: bad "
+                             "input.")
+        cmd.add_argument("file", help="campaign (or run) HDF5 file")
+        cmd.add_argument("--p-ref", type=float, default=0.01, metavar="MPA",
+                         help="reference pressure p_Delta of the e_max law (default 0.01 MPa; "
+                              "the fitted curve does not depend on it)")
+        cmd.add_argument("--include-unconverged", action="store_true",
+                         help="use runs that hit max_steps before their stop rule")
+        cmd.add_argument("--bootstrap", type=int, default=400,
+                         help="bootstrap resamples for the confidence intervals (default 400)")
+        cmd.set_defaults(func=func)
+        if name == "fit":
+            cmd.add_argument("--json", default=None, metavar="FIT.json",
+                             help="write the fit (keys e_min, e_max_law, master_curve, "
+                                  "collapse, ...)")
+        else:
+            cmd.add_argument("--out", required=True, metavar="DIR", help="output folder")
+            cmd.add_argument("--formats", default="png,pdf",
+                             help="comma-separated: png, pdf, svg (default png,pdf)")
+    export = sub.add_parser(
+        "export", help="write a run's final configuration as VTK files (ParaView, OVITO)",
+        description="Write particles.vtu (diameter, velocity, spin, coordination), "
+                    "contacts.vtu (segments with f_n, |f_t|, tensile flag) and walls.vtu for "
+                    "one run, or for every run stored with its configuration (one folder "
+                    "each). Exit code 2: bad input.")
+    export.add_argument("file", help="run or campaign HDF5 file")
+    export.add_argument("--run", default=None, metavar="ID", help="the run to export")
+    export.add_argument("--vtk", required=True, metavar="DIR", help="output folder")
+    export.set_defaults(func=cmd_export)
     show = sub.add_parser("show", help="print a table of the runs in an HDF5 file")
     show.add_argument("file")
     show.set_defaults(func=cmd_show)

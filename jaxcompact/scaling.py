@@ -85,13 +85,19 @@ def master_log_s(params, log_eta_star):
 
 
 def derived(params) -> dict[str, float]:
-    """The reported quantities from (ln a, ln b, alpha, v)."""
+    """The reported quantities from (ln a, ln b, alpha, v); all NaN when the two laws have
+    merged (beta = alpha to rounding, a degenerate fit): then no crossover exists."""
     log_a, log_b, alpha, v = (float(x) for x in params)
-    beta = alpha + math.exp(v)
-    log_eta_m = (log_a - log_b) / (beta - alpha)
-    big_a = math.exp(log_a + alpha * log_eta_m)
-    return {"A": big_a, "alpha": alpha, "beta": beta, "eta_star_m": math.exp(log_eta_m),
-            "s_m": 1.0 / (2.0 * big_a), "a": math.exp(log_a), "b": math.exp(log_b)}
+    keys = ("A", "alpha", "beta", "eta_star_m", "s_m", "a", "b")
+    with np.errstate(all="ignore"):
+        beta = alpha + np.exp(v)
+        log_eta_m = (log_a - log_b) / (beta - alpha)
+        big_a = np.exp(log_a + alpha * log_eta_m)
+        out = dict(zip(keys, (big_a, alpha, beta, np.exp(log_eta_m), 1.0 / (2.0 * big_a),
+                              np.exp(log_a), np.exp(log_b)), strict=True))
+    if not all(np.isfinite(x) and x != 0 for k, x in out.items() if k != "alpha"):
+        return dict.fromkeys(keys, math.nan)
+    return {k: float(x) for k, x in out.items()}
 
 
 @functools.cache
@@ -171,11 +177,13 @@ def fit_master_curve(eta_star_values, s_values, starts: int = 8, bootstrap: int 
     counts = rng.multinomial(len(x), np.full(len(x), 1.0 / len(x)), size=bootstrap)
     boot, _ = fitter(jnp.tile(jnp.asarray(optimum), (bootstrap, 1)), jnp.asarray(x),
                      jnp.asarray(y), jnp.asarray(counts, jnp.float64))
-    samples = [derived(p) for p in np.asarray(boot) if np.all(np.isfinite(p))]
+    samples = [d for d in (derived(p) for p in np.asarray(boot) if np.all(np.isfinite(p)))
+               if all(math.isfinite(v) for v in d.values())]
     lo, hi = 100 * (1 - level) / 2, 100 * (1 + level) / 2
+    keys = ("A", "alpha", "beta", "eta_star_m", "s_m", "a", "b")
     ci = {k: (float(np.percentile([s[k] for s in samples], lo)),
               float(np.percentile([s[k] for s in samples], hi)))
-          for k in samples[0]}
+          if samples else (math.nan, math.nan) for k in keys}
     residuals = y - np.asarray(master_log_s(jnp.asarray(optimum), jnp.asarray(x)))
     ss_tot = float(np.sum((y - y.mean()) ** 2))
     r2 = 1.0 - float(np.sum(residuals**2)) / ss_tot if ss_tot > 0 else math.nan
@@ -205,25 +213,305 @@ class EmaxFit:
                                             * np.log(p / self.p_ref_mpa))
 
 
-def fit_e_max(pressure_mpa, e_max_values, e_min: float, p_ref_mpa: float = 0.01,
-              iterations: int = 500) -> EmaxFit:
-    """Least squares in e_max of e_min + Delta_e / (1 + C Delta_e ln(p/p_ref))."""
+@functools.cache
+def _e_max_fitter(iterations: int):
     jax = _jax()
     import jax.numpy as jnp
 
+    def fit(x0, lp, y):
+        def loss(p):
+            delta = jnp.exp(p[0])
+            return jnp.mean((y - delta / (1.0 + p[1] * delta * lp)) ** 2)
+
+        return _minimise(loss, x0, iterations)
+
+    # One compilation per number of pressures; bootstrap draws are vmapped.
+    return jax.jit(fit), jax.jit(jax.vmap(fit, in_axes=(0, None, 0)))
+
+
+def _e_max_start(lp, y) -> list[float]:
+    # The exact linear fit of 1/(e_max - e_min) against ln(p/p_ref).
+    slope, intercept = np.polyfit(lp, 1.0 / y, 1)
+    return [math.log(1.0 / max(intercept, 1e-6)), slope]
+
+
+def fit_e_max(pressure_mpa, e_max_values, e_min: float, p_ref_mpa: float = 0.01,
+              iterations: int = 500) -> EmaxFit:
+    """Least squares in e_max of e_min + Delta_e / (1 + C Delta_e ln(p/p_ref))."""
+    jnp = _jax().numpy
     lp = np.log(np.asarray(pressure_mpa, np.float64) / p_ref_mpa)
     y = np.asarray(e_max_values, np.float64) - e_min
     if np.any(y <= 0):
         raise ValueError("plateau void ratios must exceed e_min")
-    # Start from the exact linear fit of 1/(e_max - e_min) against ln(p/p_ref).
-    slope, intercept = np.polyfit(lp, 1.0 / y, 1)
-    x0 = jnp.asarray([math.log(1.0 / max(intercept, 1e-6)), slope])
-    lp_j, y_j = jnp.asarray(lp), jnp.asarray(y)
-
-    def loss(p):
-        delta = jnp.exp(p[0])
-        return jnp.mean((y_j - delta / (1.0 + p[1] * delta * lp_j)) ** 2)
-
-    params, value = jax.jit(lambda x: _minimise(loss, x, iterations))(x0)
+    params, value = _e_max_fitter(iterations)[0](jnp.asarray(_e_max_start(lp, y)),
+                                                 jnp.asarray(lp), jnp.asarray(y))
     return EmaxFit(float(jnp.exp(params[0])), float(params[1]), p_ref_mpa, e_min,
                    float(value))
+
+
+# --- campaign analysis -----------------------------------------------------------------
+DEFORMABLE_RATIO = 0.05        # sigma_c/sigma_e above this leaves the rigid-particle model
+PLATEAU_MIN_ETA = 1.0          # e_max candidates: cohesion at least the applied pressure
+PLATEAU_TOL = 0.05             # ... whose e stays within this of the plateau mean
+E_MIN_DECADES = 1.0            # e_min: runs within this many decades of the lowest eta*
+COLLAPSE_NEIGHBOURS = 6
+_FAMILY_KEYS = {"alpha_n": "damping", "wall_mass_ratio": "wall_mass",
+                "initial_void_ratio": "initial_void"}
+_TABLE_KEYS = {"sigma_c": "sigma_c_mpa", "pressure": "pressure_mpa", "sigma_e": "sigma_e_mpa",
+               "alpha_n": "alpha_n", "wall_mass_ratio": "wall_mass_ratio",
+               "initial_void_ratio": "initial_void_ratio", "n_particles": "n_particles",
+               "void_ratio": "void_ratio", "packing_fraction": "packing_fraction", "Z": "Z",
+               "Z_plus": "Z_plus", "Z_minus": "Z_minus", "beta_plus": "beta_plus",
+               "beta_minus": "beta_minus"}
+
+
+def collapse_metric(x, y, neighbours: int = COLLAPSE_NEIGHBOURS) -> dict[str, float]:
+    """How tightly y collapses on one curve of x: each point is predicted by a straight line
+    through its `neighbours` nearest points in ln x (itself left out); the metric is the rms
+    prediction error over the standard deviation of y.  0 is a perfect collapse; about 1 or
+    more means x explains nothing of y's spread.  Non-finite points are left out."""
+    x = np.log(np.asarray(x, np.float64))
+    y = np.asarray(y, np.float64)
+    keep = np.isfinite(x) & np.isfinite(y)
+    x, y = x[keep], y[keep]
+    n = len(x)
+    k = min(neighbours, n - 1)
+    if n < 4 or np.std(y) == 0:
+        return {"value": math.nan, "n": int(n), "neighbours": int(k)}
+    errors = []
+    for i in range(n):
+        others = np.delete(np.arange(n), i)
+        near = others[np.argsort(np.abs(x[others] - x[i]), kind="stable")[:k]]
+        if np.ptp(x[near]) > 0:
+            slope, intercept = np.polyfit(x[near], y[near], 1)
+            errors.append(y[i] - (slope * x[i] + intercept))
+        else:
+            errors.append(y[i] - y[near].mean())
+    value = float(np.sqrt(np.mean(np.square(errors))) / np.std(y))
+    return {"value": value, "n": int(n), "neighbours": int(k)}
+
+
+def _reference_values(values) -> float:
+    rounded = np.round(np.asarray(values, np.float64), 6)
+    uniq, counts = np.unique(rounded, return_counts=True)
+    return float(uniq[np.argmax(counts)])
+
+
+def campaign_table(runs: dict) -> dict[str, np.ndarray]:
+    """One row per run: parameters, final scalars, eta, eta*, p_crit and the family."""
+    ids = sorted(runs)
+    attrs = [runs[r]["attrs"] for r in ids]
+    table: dict[str, np.ndarray] = {"run_id": np.asarray(ids, dtype=object)}
+    for name, key in _TABLE_KEYS.items():
+        table[name] = np.asarray([float(a.get(key, math.nan)) for a in attrs], np.float64)
+    table["converged"] = np.asarray([bool(a.get("converged", False)) for a in attrs])
+    table["status"] = np.asarray([str(a.get("status", "")) for a in attrs], dtype=object)
+    table["eta"] = eta(table["sigma_c"], table["pressure"])
+    table["eta_star"] = eta_star(table["sigma_c"], table["pressure"], table["sigma_e"])
+    table["p_crit"] = p_crit(table["sigma_c"], table["sigma_e"])
+    family = np.full(len(ids), "main", dtype=object)
+    if ids:
+        differs = {key: ~np.isclose(table[key], _reference_values(table[key]), rtol=1e-6)
+                   for key in _FAMILY_KEYS}
+        count = sum(d.astype(int) for d in differs.values())
+        for key, name in _FAMILY_KEYS.items():
+            family[differs[key] & (count == 1)] = name
+        family[count > 1] = "other"
+    table["family"] = family
+    return table
+
+
+@dataclasses.dataclass
+class Analysis:
+    table: dict[str, np.ndarray]
+    e_min: dict[str, float] | None
+    e_max_points: dict[str, np.ndarray] | None
+    e_max_fit: EmaxFit | None
+    e_max_ci: dict[str, tuple[float, float]]
+    master: MasterFit | None
+    collapse: dict[str, dict[str, float]]
+    notes: list[str]
+    settings: dict[str, Any]
+
+    def to_json(self) -> dict[str, Any]:
+        t = self.table
+        flags = [f for f in t["flags"] if f]
+        counts: dict[str, int] = {}
+        for entry in flags:
+            for reason in entry.split(","):
+                counts[reason] = counts.get(reason, 0) + 1
+        law = None
+        if self.e_max_fit is not None:
+            law = {k: {"value": getattr(self.e_max_fit, k), "ci_low": self.e_max_ci[k][0],
+                       "ci_high": self.e_max_ci[k][1]} for k in ("delta_e", "C")}
+            law["p_ref_mpa"] = self.e_max_fit.p_ref_mpa
+            law["points"] = {k: [float(v) for v in vals]
+                             for k, vals in self.e_max_points.items()}
+        return {"n_runs": len(t["run_id"]), "n_used": int(np.sum(t["used"])),
+                "flag_counts": counts, "settings": self.settings, "e_min": self.e_min,
+                "e_max_law": law,
+                "master_curve": None if self.master is None else self.master.to_json(),
+                "collapse": self.collapse, "notes": self.notes}
+
+
+def _e_min(t, used, decades: float, level: float):
+    main = used & (t["family"] == "main")
+    if not np.any(main):
+        return None
+    cut = np.min(t["eta_star"][main]) * 10**decades
+    pick = main & (t["eta_star"] <= cut)
+    e = t["void_ratio"][pick]
+    error = float(np.std(e, ddof=1) / math.sqrt(len(e))) if len(e) > 1 else math.nan
+    z = _normal_quantile(0.5 + level / 2)
+    value = float(np.mean(e))
+    return {"value": value, "error": error, "ci_low": value - z * error,
+            "ci_high": value + z * error, "n": int(len(e)), "eta_star_max": float(cut),
+            "spread": float(np.ptp(e))}
+
+
+def _normal_quantile(q: float) -> float:
+    from statistics import NormalDist
+
+    return NormalDist().inv_cdf(q)
+
+
+def _plateaus(t, used, min_eta: float, tol: float):
+    """Per pressure: grow the plateau from the highest eta* down while e stays within tol
+    of the running mean (at least two runs)."""
+    rows = []
+    for p in np.unique(t["pressure"][used & (t["family"] == "main")]):
+        cand = np.flatnonzero(used & (t["family"] == "main") & (t["pressure"] == p)
+                              & (t["eta"] >= min_eta))
+        cand = cand[np.argsort(-t["eta_star"][cand])]
+        chosen: list[int] = []
+        for i in cand:
+            if chosen and abs(t["void_ratio"][i] - np.mean(t["void_ratio"][chosen])) > tol:
+                break
+            chosen.append(int(i))
+        if len(chosen) >= 2:
+            e = t["void_ratio"][chosen]
+            rows.append((p, e.mean(), np.std(e, ddof=1) / math.sqrt(len(e)), len(e)))
+    if not rows:
+        return None
+    cols = np.asarray(rows, np.float64).T
+    return {"pressure": cols[0], "e_max": cols[1], "error": cols[2], "n": cols[3]}
+
+
+def analyse(runs: dict, p_ref_mpa: float = 0.01, include_unconverged: bool = False,
+            bootstrap: int = 400, level: float = 0.9, seed: int = 0) -> Analysis:
+    """The SPEC 6 analysis of a campaign (runs as from store.read_runs).
+
+    Flagging (a flagged run is kept in the table and the figures, and left out of the
+    fits; `flags` says why):
+      failed         the run ended with status "failed";
+      not_converged  it hit max_steps before its stop rule (unless include_unconverged);
+      deformable     sigma_c/sigma_e > 0.05: overlaps beyond 5 % of d, outside the
+                     rigid-particle scaling (SPEC 4);
+      e_r_outside    e_r not inside (0, 1), so s is undefined (master-curve fit only).
+    Only the main family (runs at the campaign's reference alpha_n, m_w/m and e_i) enters
+    e_min, e_max and the master curve; the others enter their own collapses.
+    """
+    t = campaign_table(runs)
+    n = len(t["run_id"])
+    notes: list[str] = []
+    flags = [[] for _ in range(n)]
+    for i in range(n):
+        if t["status"][i] != "done":
+            flags[i].append("failed")
+        elif not t["converged"][i] and not include_unconverged:
+            flags[i].append("not_converged")
+        if t["sigma_c"][i] / t["sigma_e"][i] > DEFORMABLE_RATIO:
+            flags[i].append("deformable")
+    base_used = np.asarray([not f for f in flags])
+    e_min = _e_min(t, base_used, E_MIN_DECADES, level)
+    if e_min is None:
+        notes.append("e_min: no usable main-family run")
+    plateaus = _plateaus(t, base_used, PLATEAU_MIN_ETA, PLATEAU_TOL)
+    fit, fit_ci = None, {}
+    if e_min is not None and plateaus is not None and len(plateaus["pressure"]) >= 2:
+        fit = fit_e_max(plateaus["pressure"], plateaus["e_max"], e_min["value"], p_ref_mpa)
+        fit_ci = _e_max_ci(plateaus, e_min["value"], p_ref_mpa, bootstrap, level, seed)
+    else:
+        notes.append(f"e_max law: needs plateau runs (eta >= {PLATEAU_MIN_ETA:g}, e within "
+                     f"{PLATEAU_TOL:g}) at two or more pressures")
+    e_r = np.full(n, math.nan)
+    if fit is not None:
+        e_max = fit.e_max(t["pressure"])
+        e_r = (t["void_ratio"] - e_min["value"]) / (e_max - e_min["value"])
+        phi_lo, phi_hi = 1.0 / (1.0 + e_max), 1.0 / (1.0 + e_min["value"])
+        t["phi_r"] = (t["packing_fraction"] - phi_lo) / (phi_hi - phi_lo)
+    else:
+        t["phi_r"] = np.full(n, math.nan)
+    t["e_r"] = e_r
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t["s"] = np.where((e_r > 0) & (e_r < 1), (1 - e_r) / e_r, math.nan)
+    for i in range(n):
+        if fit is not None and not (0 < e_r[i] < 1) and t["family"][i] == "main":
+            flags[i].append("e_r_outside")
+    t["flags"] = np.asarray([",".join(f) for f in flags], dtype=object)
+    t["used"] = np.asarray([not f for f in flags])
+    master = None
+    fit_rows = t["used"] & (t["family"] == "main") & np.isfinite(t["s"])
+    if np.sum(fit_rows) >= 5:
+        master = fit_master_curve(t["eta_star"][fit_rows], t["s"][fit_rows],
+                                  bootstrap=bootstrap, level=level, seed=seed)
+        if not math.isfinite(master.values["eta_star_m"]):
+            notes.append("master curve: the two power laws merged (one law fits these "
+                         "data), so the crossover is undefined")
+    elif fit is not None:
+        notes.append(f"master curve: {int(np.sum(fit_rows))} usable runs with e_r in (0, 1); "
+                     "5 or more are needed")
+    settings = {"p_ref_mpa": p_ref_mpa, "include_unconverged": include_unconverged,
+                "deformable_ratio": DEFORMABLE_RATIO, "plateau_min_eta": PLATEAU_MIN_ETA,
+                "plateau_tol": PLATEAU_TOL, "e_min_decades": E_MIN_DECADES,
+                "collapse_neighbours": COLLAPSE_NEIGHBOURS, "level": level,
+                "bootstrap": bootstrap}
+    return Analysis(t, e_min, plateaus, fit, fit_ci, master, _collapses(t, notes), notes,
+                    settings)
+
+
+def _e_max_ci(plateaus, e_min: float, p_ref_mpa: float, bootstrap: int, level: float,
+              seed: int, iterations: int = 500) -> dict[str, tuple[float, float]]:
+    """Parametric bootstrap: each plateau value redrawn from its standard error."""
+    jnp = _jax().numpy
+    rng = np.random.default_rng(seed)
+    err = np.nan_to_num(plateaus["error"])
+    lp = np.log(plateaus["pressure"] / p_ref_mpa)
+    draws = plateaus["e_max"] + err * rng.standard_normal((bootstrap, len(err))) - e_min
+    draws = draws[np.all(draws > 0, axis=1)]
+    if not len(draws):
+        return {"delta_e": (math.nan, math.nan), "C": (math.nan, math.nan)}
+    x0 = np.asarray([_e_max_start(lp, d) for d in draws])
+    params, _ = _e_max_fitter(iterations)[1](jnp.asarray(x0), jnp.asarray(lp),
+                                             jnp.asarray(draws))
+    params = np.asarray(params)
+    samples = {"delta_e": np.exp(params[:, 0]), "C": params[:, 1]}
+    lo, hi = 100 * (1 - level) / 2, 100 * (1 + level) / 2
+    return {k: (float(np.percentile(v, lo)), float(np.percentile(v, hi)))
+            for k, v in samples.items()}
+
+
+def _collapses(t, notes: list[str]) -> dict[str, dict[str, float]]:
+    out: dict[str, dict[str, float]] = {}
+    main = t["used"] & (t["family"] == "main")
+    pairs = [("void_ratio", "eta"), ("void_ratio", "eta_star"), ("e_r", "eta_star"),
+             ("Z_plus", "eta"), ("Z_plus", "eta_star"), ("Z_minus", "eta"),
+             ("Z_minus", "eta_star"), ("beta_plus", "eta"), ("beta_plus", "eta_star"),
+             ("beta_minus", "eta"), ("beta_minus", "eta_star")]
+    for y, x in pairs:
+        out[f"{y}_vs_{x}"] = collapse_metric(t[x][main], t[y][main])
+    # Damping: the damping family with the main runs at its pressure and stiffness.
+    damp = t["family"] == "damping"
+    if np.any(damp):
+        p0, e0 = t["pressure"][damp][0], t["sigma_e"][damp][0]
+        ok = np.asarray([not ({"failed", "deformable"} & set(f.split(","))) for f in t["flags"]])
+        rows = ((damp | (t["family"] == "main")) & np.isclose(t["pressure"], p0)
+                & np.isclose(t["sigma_e"], e0) & ok)
+        a, es = t["alpha_n"][rows], t["eta_star"][rows]
+        for name, x in (("eta_star", es), ("alpha_n_eta_star", a * es),
+                        ("alpha_n^0.25_eta_star", a**0.25 * es),
+                        ("alpha_n^-0.25_eta_star", a**-0.25 * es)):
+            out[f"damping_void_ratio_vs_{name}"] = collapse_metric(x, t["void_ratio"][rows])
+    else:
+        notes.append("damping collapse: no runs that differ only in alpha_n")
+    return out

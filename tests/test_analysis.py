@@ -1,0 +1,169 @@
+"""Campaign analysis (SPEC 6) on a real small campaign (sweeps/quick.toml) and on synthetic
+tables: flagging, e_min, the e_max law's reference-pressure invariance, collapse metrics,
+and the fit / figures / export commands."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from jaxcompact import cli, scaling
+from jaxcompact.store import read_runs
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory):
+    path = tmp_path_factory.mktemp("quick") / "quick.h5"
+    assert cli.main(["sweep", "sweeps/quick.toml", "--out", str(path), "--batch", "8",
+                     "--configurations"]) == 0
+    return path
+
+
+@pytest.fixture(scope="module")
+def analysis(quick):
+    return scaling.analyse(read_runs(quick), include_unconverged=True, bootstrap=50)
+
+
+def _run(sigma_c, p, sigma_e=1e4, e=1.0, converged=True, status="done", alpha_n=0.25):
+    return {"attrs": {"sigma_c_mpa": sigma_c, "pressure_mpa": p, "sigma_e_mpa": sigma_e,
+                      "alpha_n": alpha_n, "wall_mass_ratio": 96.0, "initial_void_ratio": 1.72,
+                      "n_particles": 100, "void_ratio": e, "packing_fraction": 1 / (1 + e),
+                      "Z": 4.0, "Z_plus": 3.0, "Z_minus": 1.0, "beta_plus": 2.0,
+                      "beta_minus": 3.0, "converged": converged, "status": status}}
+
+
+def test_flagging_rules_and_families():
+    runs = {"a": _run(0.002, 1.0, e=0.8), "b": _run(0.002, 0.1, e=0.82),
+            "c": _run(1.0, 0.1, converged=False), "d": _run(600.0, 0.1, sigma_e=1e4),
+            "e": _run(1.0, 0.1, status="failed"), "f": _run(1.0, 0.1, alpha_n=0.75),
+            "g": _run(2.0, 0.1)}
+    a = scaling.analyse(runs, bootstrap=20)
+    flags = dict(zip(a.table["run_id"], a.table["flags"], strict=True))
+    assert "not_converged" in flags["c"] and "deformable" in flags["d"]
+    assert flags["e"].startswith("failed")
+    assert dict(zip(a.table["run_id"], a.table["family"], strict=True))["f"] == "damping"
+    # A flagged run stays in the table (never silently dropped) but not in the fits.
+    assert len(a.table["run_id"]) == len(runs)
+    assert not a.table["used"][list(a.table["run_id"]).index("c")]
+    unconverged = scaling.analyse(runs, include_unconverged=True, bootstrap=20)
+    assert "not_converged" not in dict(zip(unconverged.table["run_id"],
+                                           unconverged.table["flags"], strict=True))["c"]
+    # e_min: the two cohesionless runs (within a decade of the lowest eta*).
+    assert a.e_min["n"] == 2 and a.e_min["value"] == pytest.approx(0.81)
+    assert a.e_min["error"] == pytest.approx(0.01)
+
+
+def test_collapse_metric_separates_good_and_bad_collapse():
+    rng = np.random.default_rng(1)
+    x = 10 ** rng.uniform(-4, 1, 60)
+    assert scaling.collapse_metric(x, 0.3 * np.log(x) + 1)["value"] < 1e-10
+    # y depends on x* = x sqrt(q) only; against x alone the q-scatter shows.
+    q = 10 ** rng.uniform(-2, 2, 60)
+    y = np.tanh(0.4 * np.log10(x * np.sqrt(q)) + 1) + 0.01 * rng.standard_normal(60)
+    good = scaling.collapse_metric(x * np.sqrt(q), y)["value"]
+    bad = scaling.collapse_metric(x, y)["value"]
+    assert good < 0.1 and bad > 3 * good
+    assert scaling.collapse_metric(x, rng.standard_normal(60))["value"] > 0.9
+
+
+def test_quick_campaign_analysis(quick, analysis):
+    t = analysis.table
+    families = dict(zip(*np.unique(t["family"].astype(str), return_counts=True), strict=True))
+    assert families == {"main": 18, "damping": 4, "wall_mass": 2, "initial_void": 2}
+    # e_min by hand from the stored runs.
+    runs = read_runs(quick)
+    main = [r["attrs"] for r in runs.values()
+            if math.isclose(r["attrs"]["wall_mass_ratio"], 96)
+            and math.isclose(r["attrs"]["initial_void_ratio"], 1.72)
+            and abs(r["attrs"]["alpha_n"] - 0.248) < 1e-3]
+    es = np.array([a["sigma_c_mpa"] / math.sqrt(a["pressure_mpa"] * a["sigma_e_mpa"])
+                   for a in main])
+    low = [a["void_ratio"] for a, x in zip(main, es, strict=True) if x <= 10 * es.min()]
+    assert analysis.e_min["value"] == pytest.approx(np.mean(low), rel=1e-12)
+    # e_r is defined with e_max at each run's pressure; out-of-range e_r is flagged.
+    fit = analysis.e_max_fit
+    assert fit is not None
+    e_r = (t["void_ratio"] - fit.e_min) / (fit.e_max(t["pressure"]) - fit.e_min)
+    np.testing.assert_allclose(t["e_r"], e_r, rtol=1e-12)
+    main_rows = t["family"] == "main"
+    outside = main_rows & ~((e_r > 0) & (e_r < 1))
+    assert all("e_r_outside" in f for f in t["flags"][outside])
+    assert analysis.master is not None
+    assert analysis.master.n_points == int(np.sum(main_rows & t["used"]))
+
+
+def test_e_max_law_invariant_to_reference_pressure(quick, analysis):
+    other = scaling.analyse(read_runs(quick), p_ref_mpa=0.1, include_unconverged=True,
+                            bootstrap=20)
+    p = np.geomspace(0.01, 1.0, 7)
+    np.testing.assert_allclose(other.e_max_fit.e_max(p), analysis.e_max_fit.e_max(p),
+                               rtol=1e-6)
+    assert other.e_max_fit.delta_e != pytest.approx(analysis.e_max_fit.delta_e, rel=1e-3)
+
+
+def test_fit_command_json(quick, tmp_path, capsys):
+    out = tmp_path / "fit.json"
+    assert cli.main(["fit", str(quick), "--json", str(out), "--include-unconverged",
+                     "--bootstrap", "50"]) == 0
+    fit = json.loads(out.read_text())
+    assert {"e_min", "e_max_law", "master_curve", "collapse"} <= set(fit)
+    assert set(fit["e_max_law"]) >= {"delta_e", "C", "p_ref_mpa"}
+    for key in ("A", "alpha", "beta", "eta_star_m", "s_m"):
+        assert set(fit["master_curve"][key]) == {"value", "ci_low", "ci_high"}
+    for key in ("delta_e", "C"):
+        entry = fit["e_max_law"][key]
+        assert entry["ci_low"] <= entry["value"] <= entry["ci_high"]
+    assert fit["collapse"]["void_ratio_vs_eta_star"]["n"] >= 5
+    assert "damping_void_ratio_vs_alpha_n_eta_star" in fit["collapse"]
+    printed = capsys.readouterr().out
+    assert "e_min" in printed and "collapse" in printed
+    assert cli.main(["fit", str(tmp_path / "missing.h5")]) == 2
+    assert cli.main(["fit", str(quick), "--bootstrap", "3"]) == 2
+
+
+STEMS = {"series_e_Z", "e_vs_p", "e_vs_sigma_c_fixed_p", "e_vs_sigma_c_fixed_sigma_e",
+         "e_vs_eta", "e_phi_vs_eta_star", "e_max_vs_p", "e_r_vs_eta_star", "s_vs_eta_star",
+         "damping_collapse", "wall_mass_series", "initial_void_series", "profiles",
+         "Z_pm_vs_eta", "e_r_vs_Zminus_over_Z", "force_pdf", "beta_vs_eta", "force_network"}
+
+
+def test_figures_every_kind(quick, analysis, tmp_path):
+    from jaxcompact.figures import make_figures
+
+    files, notices = make_figures(read_runs(quick), analysis, tmp_path, ("png",))
+    assert {f.stem for f in files} == STEMS, notices
+    assert all(f.stat().st_size > 10_000 for f in files)
+
+
+def test_figures_skip_missing_data_with_notice(quick, tmp_path, capsys):
+    # Without configurations (as in a plain campaign) the force figures have no data.
+    runs = read_runs(quick)
+    for run in runs.values():
+        for key in ("positions", "contacts"):
+            run["final"].pop(key, None)
+    from jaxcompact.figures import make_figures
+
+    files, notices = make_figures(runs, scaling.analyse(runs, bootstrap=20), tmp_path,
+                                  ("png",))
+    skipped = {n.split(":")[0] for n in notices}
+    assert {"force_pdf", "force_network"} <= skipped
+    assert {f.stem for f in files} | skipped == STEMS
+    assert cli.main(["figures", str(quick), "--out", str(tmp_path / "cli"),
+                     "--formats", "png,pdf", "--bootstrap", "20"]) == 0
+    assert "notice:" in capsys.readouterr().err
+    assert (tmp_path / "cli" / "e_vs_eta.pdf").exists()
+    assert cli.main(["figures", str(quick), "--out", str(tmp_path), "--formats", "gif"]) == 2
+
+
+def test_export_command(quick, tmp_path):
+    import meshio
+
+    runs = read_runs(quick)
+    rid = sorted(runs)[0]
+    assert cli.main(["export", str(quick), "--run", rid, "--vtk", str(tmp_path)]) == 0
+    mesh = meshio.read(tmp_path / "particles.vtu")
+    np.testing.assert_array_equal(mesh.points, runs[rid]["final"]["positions"])
+    assert cli.main(["export", str(quick), "--run", "run-nope", "--vtk", str(tmp_path)]) == 2
