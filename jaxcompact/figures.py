@@ -1,0 +1,505 @@
+"""Figures of a campaign (the reference study's set) from the stored runs and the scaling
+analysis.  Each legend names the parameter that colour, marker or line style encodes.
+Flagged runs (non-empty ``table["flags"]``) are drawn open (markers) or faded with an open
+end marker (curves), labelled "flagged"; runs without a drawable value (NaN, or <= 0 on a
+log axis) are counted over the panel.  A figure whose data are missing is skipped."""
+
+from __future__ import annotations
+
+import functools
+import itertools
+import math
+from pathlib import Path
+
+import numpy as np
+
+LABELS = {
+    "void_ratio": "$e$", "packing_fraction": r"$\phi$", "Z": "$Z$", "Z_plus": "$Z^+$",
+    "Z_minus": "$Z^-$", "Zm_over_Z": "$Z^-/Z$", "beta_plus": r"$\beta^+$",
+    "beta_minus": r"$\beta^-$", "eta": r"$\eta = \sigma_c/p$",
+    "eta_star": r"$\eta^* = \sigma_c/\sqrt{p\,\sigma_e}$", "a_eta_star": r"$\alpha_n\,\eta^*$",
+    "a14_eta_star": r"$\alpha_n^{1/4}\,\eta^*$", "am14_eta_star": r"$\alpha_n^{-1/4}\,\eta^*$",
+    "e_r": r"$e_r = (e - e_{\min})/(e_{\max} - e_{\min})$",
+    "phi_r": r"$\phi_r = (\phi - \phi_{\min})/(\phi_{\max} - \phi_{\min})$",
+    "s": "$s = (1 - e_r)/e_r$", "sigma_c": r"$\sigma_c$ [MPa]", "pressure": "$p$ [MPa]",
+    "sigma_e": r"$\sigma_e$ [MPa]", "p_crit": r"$p_c = \sigma_c^2/\sigma_e$ [MPa]",
+}
+LOG = {"eta", "eta_star", "a_eta_star", "a14_eta_star", "am14_eta_star", "sigma_c",
+       "pressure", "sigma_e", "s", "p_crit"}
+PARAMS = {"sigma_c": (r"\sigma_c", " MPa"), "pressure": ("p", " MPa"),
+          "sigma_e": (r"\sigma_e", " MPa"), "alpha_n": (r"\alpha_n", ""),
+          "wall_mass_ratio": ("m_w/m", ""), "initial_void_ratio": ("e_i", "")}
+MARKERS, STYLES, GREY = "osD^vP*Xph", ["-", "--", ":", "-."], "0.45"
+FLAG_MARKER = ("flagged (open)", {"ls": "", "marker": "o", "mfc": "none", "mec": "k"})
+FLAG_CURVE = ("flagged (faded, open end)",
+              {"color": GREY, "alpha": 0.5, "marker": "o", "mfc": "none"})
+
+
+class _Skip(Exception):
+    """The figure's data are missing; the message says what is missing."""
+
+
+def _g(v) -> str:
+    """A number for mathtext: 3 significant digits, powers of ten outside [1e-3, 1e3)."""
+    v = float(v)
+    if not math.isfinite(v) or v == 0 or (abs(v) >= 1e-3 and "e" not in f"{v:.3g}"):
+        return f"{v:.3g}"
+    mant, exp = f"{v:.2e}".split("e")
+    mant = mant.rstrip("0").rstrip(".")
+    return ("" if mant == "1" else mant + r"\times") + f"10^{{{int(exp)}}}"
+
+
+def _param(key: str, value) -> str:
+    return f"${PARAMS[key][0]} = {_g(value)}${PARAMS[key][1]}"
+
+
+def _spread(values, k: int) -> np.ndarray:
+    """Up to k entries spread evenly over values (in their order)."""
+    values = np.asarray(values)
+    return values if len(values) <= k else values[
+        np.unique(np.round(np.linspace(0, len(values) - 1, k)).astype(int))]
+
+
+def _levels(values) -> np.ndarray:
+    return np.unique(values[np.isfinite(values)] if values.dtype.kind == "f" else values)
+
+
+def _middle(values):
+    levels = _levels(values)
+    return levels[(len(levels) - 1) // 2] if len(levels) else math.nan
+
+
+def _palette(plt, levels, name="viridis") -> dict:
+    cmap = plt.get_cmap(name)
+    return {v: cmap(0.88 * k / max(len(levels) - 1, 1)) for k, v in enumerate(levels)}
+
+
+def _style_axes(ax, xlabel, ylabel, logx=False, logy=False):
+    ax.set(xscale="log" if logx else "linear", yscale="log" if logy else "linear",
+           xlabel=xlabel, ylabel=ylabel)
+    ax.grid(alpha=0.25)
+
+
+def _tidy_log_axes(fig):
+    """Minor tick labels (at 2 and 5 only) on log axes spanning under two decades."""
+    from matplotlib.ticker import FuncFormatter, NullFormatter
+
+    for ax in fig.axes:
+        for axis, lim in ((ax.xaxis, ax.get_xlim()), (ax.yaxis, ax.get_ylim())):
+            if axis.get_scale() == "log" and min(lim) > 0:
+                wide = abs(math.log10(lim[1] / lim[0])) >= 2
+                axis.set_minor_formatter(NullFormatter() if wide else FuncFormatter(
+                    lambda v, _: f"${_g(v)}$" if f"{v:.1e}"[:3] in ("2.0", "5.0") else ""))
+
+
+def _legend(fig, entries, title, flagged=None):
+    """A legend right of the panels: entries (label, Line2D keywords), then `flagged`."""
+    from matplotlib.lines import Line2D
+
+    handles = [Line2D([], [], label=label, **kw)
+               for label, kw in entries + ([flagged] if flagged else [])]
+    fig.legend(handles=handles, loc="outside right upper", title=title, fontsize=8,
+               title_fontsize=8, frameon=False)
+
+
+class _Ctx:
+    """The run table (with derived columns), the runs, and shared drawing helpers."""
+
+    def __init__(self, runs, analysis, plt):
+        self.runs, self.an, self.plt, self.notes = runs, analysis, plt, []
+        table = getattr(analysis, "table", None)
+        if not table or not len(table.get("run_id", ())):
+            raise _Skip("the analysis has no run table")
+        t = {k: np.asarray(v) for k, v in table.items()}
+        self.n = n = len(t["run_id"])
+        for key in ("e_r", "s", "phi_r"):
+            t.setdefault(key, np.full(n, math.nan))
+        t.setdefault("flags", np.full(n, "", dtype=object))
+        t["used"] = np.asarray(t.get("used", t["flags"] == ""), bool)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t["Zm_over_Z"] = t["Z_minus"] / t["Z"]
+            for key, power in (("a_eta_star", 1), ("a14_eta_star", 0.25), ("am14_eta_star", -0.25)):
+                t[key] = t["alpha_n"] ** power * t["eta_star"]
+        self.t, self.main = t, t["family"] == "main"
+
+    def run(self, i) -> dict:
+        return self.runs.get(str(self.t["run_id"][i]), {})
+
+    def having(self, part: str, *keys: str) -> np.ndarray:
+        """Rows whose run stores a non-empty run[part][key] for every key."""
+        def ok(i):
+            data = self.run(i).get(part) or {}
+            return all(k in data and np.size(data[k]) > 0 for k in keys)
+        return np.asarray([ok(i) for i in range(self.n)], bool)
+
+    def flag(self, rows, kind):  # the legend's "flagged" entry, where rows hold any
+        return kind if np.any(rows & ~self.t["used"]) else None
+
+    def figure(self, rows=1, cols=1, w=4.6, h=3.6, extra=1.6):
+        fig, axes = self.plt.subplots(rows, cols, figsize=(w * cols + extra, h * rows),
+                                      layout="constrained", squeeze=False)
+        return fig, axes.ravel()
+
+    def curve(self, ax, i, x, y, **kw):
+        line, = ax.plot(x, y, lw=1.3, alpha=1.0 if self.t["used"][i] else 0.5, **kw)
+        if not self.t["used"][i] and len(x):
+            ax.plot(x[-1:], y[-1:], "o", mfc="none", mec=line.get_color(), ms=6)
+
+    def by_eta_star(self, rows, k) -> np.ndarray:
+        """Up to k of rows spread over eta* (main family preferred)."""
+        rows = rows & np.isfinite(self.t["eta_star"]) & (self.t["eta_star"] > 0)
+        rows = rows & self.main if np.any(rows & self.main) else rows
+        idx = np.flatnonzero(rows)
+        return _spread(idx[np.argsort(self.t["eta_star"][idx], kind="stable")], k)
+
+    def eta_star_colours(self, fig, axes, idx):
+        from matplotlib.colors import LogNorm
+
+        es = self.t["eta_star"][idx]
+        norm = LogNorm(es.min(), es.max() if es.max() > es.min() else es.min() * 10)
+        cmap = self.plt.get_cmap("viridis")
+        fig.colorbar(self.plt.cm.ScalarMappable(norm=norm, cmap=cmap), ax=list(axes),
+                     label=LABELS["eta_star"], shrink=0.9)
+        return lambda i: cmap(norm(self.t["eta_star"][i]))
+
+
+# --- scatter figures: y vs x, colour = one parameter, marker = another -----------------
+def _scatter(ax, ctx, sel, x, y, colour, marker, colours, markers) -> int:
+    t = ctx.t
+    xv, yv = t[x].astype(float), t[y].astype(float)
+    ok = sel & np.isfinite(xv) & np.isfinite(yv)
+    ok &= ((xv > 0) if x in LOG else True) & ((yv > 0) if y in LOG else True)
+    for (cval, col), (mval, mk) in itertools.product(colours.items(), markers.items()):
+        r = ok & (t[colour] == cval) & ((t[marker] == mval) if marker else True)
+        if np.any(r):
+            ax.scatter(xv[r], yv[r], s=30, marker=mk, zorder=3, linewidths=1.1, edgecolors=[col],
+                       facecolors=[col if u else "none" for u in t["used"][r]])
+    if missing := int(np.sum(sel) - np.sum(ok)):
+        ax.set_title(f"{missing} run(s) without a drawable value not shown", fontsize=7,
+                     color=GREY, loc="right")
+    _style_axes(ax, LABELS[x], LABELS[y], x in LOG, y in LOG)
+    return int(np.sum(ok))
+
+
+def _scatter_figure(ctx, panels, select, colour, marker, title, overlay):
+    t = ctx.t
+    sel, subtitle = select(ctx)
+    if not np.any(sel):
+        raise _Skip(subtitle)
+    colours = _palette(ctx.plt, _levels(t[colour][sel]))
+    markers = ({v: MARKERS[k % len(MARKERS)] for k, v in enumerate(_levels(t[marker][sel]))}
+               if marker else {None: "o"})
+    fig, axes = ctx.figure((len(panels) + 1) // 2, 2 if len(panels) > 1 else 1)
+    if sum(_scatter(ax, ctx, sel, x, y, colour, marker, colours, markers)
+           for ax, (x, y) in zip(axes, panels, strict=False)) == 0:
+        ys = ", ".join(dict.fromkeys(y for _, y in panels))
+        law = getattr(ctx.an, "e_max_fit", None) or not {"e_r", "s", "phi_r"} & set(ys.split(", "))
+        why = "" if law else " (no e_max law)"
+        raise _Skip(f"no run has a drawable {ys}{why}")
+    if overlay is not None:
+        overlay(ctx, axes)
+    entries = [(_param(colour, v), {"ls": "", "marker": "o", "color": c})
+               for v, c in colours.items()]
+    entries += [(_param(marker, v), {"ls": "", "marker": m, "color": GREY})
+                for v, m in markers.items() if marker]
+    _legend(fig, entries, f"colour: ${PARAMS[colour][0]}$"
+            + (f", marker: ${PARAMS[marker][0]}$" if marker else ""), ctx.flag(sel, FLAG_MARKER))
+    fig.suptitle(": ".join(filter(None, [title, subtitle])), fontsize=10)
+    return fig
+
+
+def _sel_main(ctx, key=None):
+    """The main family, at the middle value of `key` if given."""
+    if not np.any(ctx.main) or key is None:
+        return ctx.main, "main family" if np.any(ctx.main) else "no main-family runs"
+    v = _middle(ctx.t[key][ctx.main])
+    return ctx.main & np.isclose(ctx.t[key], v), f"main family, {_param(key, v)}"
+
+
+def _sel_damping(ctx):
+    t = ctx.t
+    damp = t["family"] == "damping"
+    pairs = set(zip(t["pressure"][damp], t["sigma_e"][damp], strict=True))
+    at = np.asarray([pe in pairs for pe in zip(t["pressure"], t["sigma_e"], strict=True)], bool)
+    sel = damp | (ctx.main & at)
+    if len(_levels(t["alpha_n"][sel])) < 2:
+        return sel & False, "the file has no runs with several alpha_n"
+    return sel, r"damping family with the main runs at its $p$, $\sigma_e$"
+
+
+def _master(ctx, axes, stem):
+    """The fitted master curve over the first panel: e_r (stem e_r_vs_eta_star) or s with
+    its two power laws and the crossover (where the laws have not merged into one)."""
+    if (m := getattr(ctx.an, "master", None)) is None:
+        return ctx.notes.append(f"{stem}: drawn without the master curve (no fit)")
+    v, ax = dict(m.values), axes[0]
+    if not all(math.isfinite(v[k]) for k in ("a", "b", "alpha", "beta")) and hasattr(m, "params"):
+        log_a, log_b, alpha, w = (float(q) for q in m.params)  # the optimum itself
+        v.update(a=math.exp(log_a), b=math.exp(log_b), alpha=alpha, beta=alpha + math.exp(w))
+    (lo, hi), (ylo, yhi) = ax.get_xlim(), ax.get_ylim()
+    x = np.geomspace(lo, hi, 200)
+    a_law, b_law = v["a"] * x ** v["alpha"], v["b"] * x ** v["beta"]
+    if stem == "e_r_vs_eta_star":
+        from jaxcompact.scaling import master_curve_e_r
+
+        ax.plot(x, master_curve_e_r(v, x), "k-", lw=1.2, label="master curve")
+    else:
+        ax.plot(x, 1 / (a_law + b_law), "k-", lw=1.2, label=rf"$1/s = a\,\eta^{{*\alpha}} + "
+                rf"b\,\eta^{{*\beta}}$ ($R^2$ = {getattr(m, 'r2', math.nan):.3f})")
+        ax.plot(x, 1 / a_law, "k--", lw=0.8,
+                label=rf"$s = 1/(a\,\eta^{{*\alpha}})$, $\alpha = {v['alpha']:.3g}$")
+        ax.plot(x, 1 / b_law, "k:", lw=1.0,
+                label=rf"$s = 1/(b\,\eta^{{*\beta}})$, $\beta = {v['beta']:.3g}$")
+        if math.isfinite(v["eta_star_m"]) and math.isfinite(v["s_m"]):
+            ax.plot([v["eta_star_m"]], [v["s_m"]], "r*", ms=12, zorder=4, label=(
+                rf"crossover $(\eta^*_m, s_m) = ({_g(v['eta_star_m'])}, {_g(v['s_m'])})$"))
+            ax.set_ylim(min(ylo, v["s_m"] / 2), max(yhi, v["s_m"] * 2))
+        else:
+            ax.set_ylim(ylo, yhi)
+            ax.plot([], [], " ", label="no crossover: the two laws merged")
+    ax.set_xlim(lo, hi)
+    ax.legend(fontsize=7, loc="best")
+
+
+# --- curve figures ---------------------------------------------------------------------
+def _series_figure(ctx, rows, keys, colour_key, colours, line_of, lines, line_name, title):
+    """keys(t) of rows: colour = colour_key's value, line style = lines[line_of(i)][0]."""
+    t = ctx.t
+    fig, axes = ctx.figure(1, len(keys), w=4.6 if len(keys) > 1 else 5.6)
+    for i in np.flatnonzero(rows):
+        s = ctx.run(i)["series"]
+        for ax, key in zip(axes, keys, strict=True):
+            if key in s:
+                ctx.curve(ax, i, 1e3 * s["time"], s[key], color=colours[t[colour_key][i]],
+                          ls=lines[line_of(i)][0])
+    for ax, key in zip(axes, keys, strict=True):
+        _style_axes(ax, "$t$ [ms]", LABELS[key])
+    _legend(fig, [(_param(colour_key, v), {"color": c}) for v, c in colours.items()]
+            + [(label, {"color": "k", "ls": ls}) for ls, label in lines.values()],
+            f"colour: ${PARAMS[colour_key][0]}$, line: {line_name}", ctx.flag(rows, FLAG_CURVE))
+    fig.suptitle(title, fontsize=10)
+    return fig
+
+
+def fig_series_e_Z(ctx):
+    t = ctx.t
+    sel = ctx.main & ctx.having("series", "time", "void_ratio")
+    if not np.any(sel):
+        raise _Skip("no main-family run has a time series")
+    sel &= np.isclose(t["sigma_e"], se := _middle(t["sigma_e"][sel]))
+    colours = _palette(ctx.plt, _spread(_levels(t["sigma_c"][sel]), 4), "plasma")
+    lines = {v: (STYLES[k], _param("pressure", v))
+             for k, v in enumerate(_spread(_levels(t["pressure"][sel]), 3))}
+    rows = sel & np.isin(t["sigma_c"], list(colours)) & np.isin(t["pressure"], list(lines))
+    return _series_figure(ctx, rows, ("void_ratio", "Z"), "sigma_c", colours,
+                          lambda i: t["pressure"][i], lines, "$p$",
+                          f"Compaction histories, main family, {_param('sigma_e', se)}")
+
+
+def _family_series(ctx, family):
+    t, key = ctx.t, {"wall_mass": "wall_mass_ratio", "initial_void": "initial_void_ratio"}[family]
+    has = ctx.having("series", "time", "void_ratio")
+    fam, name = (t["family"] == family) & has, family.replace("_", "-")
+    if not np.any(fam):
+        raise _Skip(f"the file has no {name}-family runs with a time series")
+    trip = list(zip(t["sigma_c"], t["pressure"], t["sigma_e"], strict=True))
+    triples = sorted({trip[i] for i in np.flatnonzero(fam)})
+    rows = has & (fam | (ctx.main & np.asarray([tr in triples for tr in trip], bool)))
+    lines = {tr: (STYLES[k % 4], f"{_param('sigma_c', tr[0])}, {_param('pressure', tr[1])}")
+             for k, tr in enumerate(triples)}
+    return _series_figure(ctx, rows, ("void_ratio",), key,
+                          _palette(ctx.plt, _levels(t[key][rows])), lambda i: trip[i], lines,
+                          r"($\sigma_c$, $p$)", f"{name} family with the matching main runs")
+
+
+def fig_profiles(ctx):
+    idx = ctx.by_eta_star(ctx.having("profile", "r_over_L", "void_ratio"), 8)
+    if not len(idx):
+        raise _Skip("no run has a void-ratio profile")
+    fig, (ax,) = ctx.figure(1, 1, w=5.2)
+    colour, values = ctx.eta_star_colours(fig, [ax], idx), []
+    for i in idx:
+        pr = ctx.run(i)["profile"]
+        ctx.curve(ax, i, pr["r_over_L"], pr["void_ratio"], color=colour(i))
+        values.append(pr["void_ratio"][np.isfinite(pr["void_ratio"])])
+    values = np.concatenate(values)
+    if np.any(values > (top := 1.3 * np.percentile(values, 90))):  # a small cube: huge e
+        ax.set_ylim(0, top)
+        ax.set_title(f"{int(np.sum(values > top))} point(s) above {top:.2f} cut off",
+                     fontsize=7, color=GREY, loc="right")
+    _style_axes(ax, "$r/L$ (cube of side $2r$ centred in the box)", "$e$ inside the cube")
+    _legend(fig, [], r"colour: $\eta^*$", ctx.flag(np.isin(np.arange(ctx.n), idx), FLAG_CURVE))
+    fig.suptitle("Void-ratio profiles", fontsize=10)
+    return fig
+
+
+def fig_e_max_vs_p(ctx):
+    pts, law = getattr(ctx.an, "e_max_points", None), getattr(ctx.an, "e_max_fit", None)
+    if not pts or not len(pts.get("pressure", ())):
+        raise _Skip("no e_max plateau estimates (too few plateau runs per pressure)")
+    p, e, err = (np.asarray(pts[k], float) for k in ("pressure", "e_max", "error"))
+    fig, (ax,) = ctx.figure(1, 1, w=5.2, extra=0.4)
+    ax.errorbar(p, e, yerr=np.nan_to_num(err), fmt="o", capsize=3, label=r"plateau $e_{\max}$")
+    if law is not None:
+        x = np.geomspace(p.min() / 2, p.max() * 2, 200)
+        ax.plot(x, law.e_max(x), "k-", lw=1.2, label=(
+            r"$e_{\max} = e_{\min} + \Delta e/[1 + C\,\Delta e\,\ln(p/p_\Delta)]$" "\n"
+            rf"$\Delta e$ = {law.delta_e:.3g}, $C$ = {law.C:.3g}, "
+            rf"$p_\Delta = {_g(law.p_ref_mpa)}$ MPa"))
+        ax.axhline(law.e_min, color=GREY, ls="--", lw=1, label=rf"$e_{{\min}}$ = {law.e_min:.3g}")
+    else:
+        ctx.notes.append("e_max_vs_p: drawn without the e_max law (no fit)")
+    _style_axes(ax, LABELS["pressure"], r"$e_{\max}$", logx=True)
+    ax.legend(fontsize=8)
+    fig.suptitle("Loosest packing (plateau of $e$ at high cohesion)", fontsize=10)
+    return fig
+
+
+def fig_force_pdf(ctx):
+    from jaxcompact.measure import force_pdf
+
+    t = ctx.t
+    ok = ctx.having("final", "contacts") & (np.isfinite(t["beta_plus"])
+                                            | np.isfinite(t["beta_minus"]))
+    if not len(idx := ctx.by_eta_star(ok, 4)):
+        raise _Skip("no run has stored contacts with a fitted force tail")
+    fig, (ax,) = ctx.figure(1, 1, w=5.4)
+    colour, edges, drawn = ctx.eta_star_colours(fig, [ax], idx), np.linspace(-1, 3, 41), []
+    for i in idx:
+        a, used = ctx.run(i)["attrs"], t["used"][i]
+        x = ctx.run(i)["final"]["contacts"][:, 2] / (a["sigma_c_mpa"] * 1e6 * a["diameter_m"] ** 2)
+        centres, density = force_pdf(x, edges)
+        density = density * np.mean((x >= edges[0]) & (x <= edges[-1]))  # over all forces
+        pos, c = density > 0, colour(i)
+        drawn.append(density[pos])
+        ax.plot(centres[pos], density[pos], "o-", lw=0.6, ms=4, color=c, mfc=c if used else "none",
+                label=rf"$\eta^* = {_g(t['eta_star'][i])}$" + ("" if used else " (flagged)"))
+        for rate, lo, hi in ((t["beta_minus"][i], -0.5, 0.0), (-t["beta_plus"][i], 0.0, 1.5)):
+            tail = pos & (centres >= lo) & (centres <= hi)
+            if np.isfinite(rate) and np.any(tail):  # prefactor: least squares in ln P
+                pref = np.mean(np.log(density[tail]) - rate * centres[tail])
+                xs = np.linspace(lo, hi, 20)
+                ax.plot(xs, np.exp(pref + rate * xs), "-", lw=2.0, color=c, alpha=0.8)
+    ax.plot([], [], "k-", lw=2, label=r"fitted tails $e^{\beta^- x}$, $e^{-\beta^+ x}$")
+    _style_axes(ax, r"$x = f_n/f_c$,  $f_c = \sigma_c d^2$ (tensile $< 0$)", "$P(x)$", logy=True)
+    if len(drawn := np.concatenate(drawn)):  # the data set the scale; steep tails are cut
+        ax.set_ylim(drawn.min() / 5, drawn.max() * 5)
+    ax.set_xlim(edges[0], edges[-1])
+    ax.legend(fontsize=7, loc="upper right")
+    fig.suptitle(r"Normal-force distribution (colour: $\eta^*$)", fontsize=10)
+    return fig
+
+
+def fig_force_network(ctx):
+    from matplotlib.collections import LineCollection, PatchCollection
+    from matplotlib.patches import Circle, Rectangle
+
+    if not len(idx := ctx.by_eta_star(ctx.having("final", "contacts", "positions"), 2)):
+        raise _Skip("no run has stored positions and contacts")
+    fig, axes = ctx.figure(1, len(idx), w=3.6, h=4.8, extra=0.4)
+    for ax, i in zip(axes, idx, strict=True):
+        run, t = ctx.run(i), ctx.t
+        d = float(run["attrs"]["diameter_m"])
+        pos, c = run["final"]["positions"] / d, run["final"]["contacts"]
+        box = run["final"].get("box_m")
+        # Stored positions are measured from the lower walls' corner.
+        lo, hi = ((np.zeros(3), box / d) if box is not None
+                  else (pos.min(0) - 0.5, pos.max(0) + 0.5))
+        inside = np.abs(pos[:, 1] - 0.5 * (lo[1] + hi[1])) < 1.5
+        a, b = c[:, 0].astype(int), c[:, 1].astype(int)  # particle-particle contacts
+        keep = inside[a] & inside[b]
+        fn = c[keep, 2]
+        ax.add_collection(PatchCollection([Circle((q[0], q[2]), 0.5) for q in pos[inside]],
+                                          facecolor="0.88", edgecolor="0.65", lw=0.4))
+        ax.add_patch(Rectangle((lo[0], lo[2]), hi[0] - lo[0], hi[2] - lo[2], fill=False, lw=0.8))
+        if len(fn):
+            seg = np.stack([pos[a[keep]][:, [0, 2]], pos[b[keep]][:, [0, 2]]], axis=1)
+            ax.add_collection(LineCollection(seg, colors=np.where(fn > 0, "red", "blue"),
+                                             linewidths=0.3 + 3.5 * np.abs(fn) / np.abs(fn).max()))
+        ax.set(aspect="equal", xlim=(lo[0] - 0.5, hi[0] + 0.5), ylim=(lo[2] - 0.5, hi[2] + 0.5),
+               xlabel="$x/d$", ylabel="$z/d$")
+        flag = "" if t["used"][i] else f"\nflagged: {t['flags'][i]}"
+        ax.set_title(", ".join(_param(k, t[k][i]) for k in ("sigma_c", "pressure", "sigma_e"))
+                     + f"\n$\\eta^* = {_g(t['eta_star'][i])}${flag}", fontsize=8)
+    fig.legend(handles=[ax.plot([], [], color="red", label="compressive $f_n > 0$")[0],
+                        ax.plot([], [], color="blue", label="tensile $f_n < 0$")[0]],
+               loc="outside lower center", ncols=2, fontsize=8, frameon=False, title_fontsize=8,
+               title=r"slice $|y - y_c| < 1.5\,d$; line width $\propto |f_n|/\max|f_n|$")
+    return fig
+
+
+def _scatters(title, colour, marker, select, panels, overlay=None):
+    """A scatter figure: panels "x:y x:y ..." (table keys), colour/marker parameters."""
+    return functools.partial(_scatter_figure, panels=[p.split(":") for p in panels.split()],
+                             select=select, colour=colour, marker=marker, title=title,
+                             overlay=overlay)
+
+
+P, SE = "pressure", "sigma_e"
+MID_SE, MID_P = functools.partial(_sel_main, key=SE), functools.partial(_sel_main, key=P)
+FIGURES = [  # (file stem, drawing function)
+    ("series_e_Z", fig_series_e_Z),
+    ("e_vs_p", _scatters("Void ratio", "sigma_c", None, MID_SE, "pressure:void_ratio")),
+    ("e_vs_sigma_c_fixed_p", _scatters("Void ratio", SE, None, MID_P, "sigma_c:void_ratio")),
+    ("e_vs_sigma_c_fixed_sigma_e", _scatters("Void ratio", P, None, MID_SE, "sigma_c:void_ratio")),
+    ("e_vs_eta", _scatters("Void ratio", P, SE, _sel_main, "eta:void_ratio")),
+    ("e_phi_vs_eta_star", _scatters("Void ratio and packing fraction", P, SE, _sel_main,
+                                    "eta_star:void_ratio eta_star:packing_fraction")),
+    ("e_max_vs_p", fig_e_max_vs_p),
+    ("e_r_vs_eta_star", _scatters(
+        "Reduced void ratio and packing fraction", P, SE, _sel_main, "eta_star:e_r eta_star:phi_r",
+        functools.partial(_master, stem="e_r_vs_eta_star"))),
+    ("s_vs_eta_star", _scatters("Master curve", P, SE, _sel_main, "eta_star:s",
+                                functools.partial(_master, stem="s_vs_eta_star"))),
+    ("damping_collapse", _scatters("Damping collapse", "alpha_n", "sigma_c", _sel_damping,
+                                   "eta_star:void_ratio a_eta_star:void_ratio "
+                                   "a14_eta_star:void_ratio am14_eta_star:void_ratio")),
+    ("wall_mass_series", functools.partial(_family_series, family="wall_mass")),
+    ("initial_void_series", functools.partial(_family_series, family="initial_void")),
+    ("profiles", fig_profiles),
+    ("Z_pm_vs_eta", _scatters("Compressive and tensile coordination", P, SE, _sel_main,
+                              "eta:Z_plus eta:Z_minus eta_star:Z_plus eta_star:Z_minus")),
+    ("e_r_vs_Zminus_over_Z", _scatters("Reduced void ratio", P, SE, _sel_main, "Zm_over_Z:e_r")),
+    ("force_pdf", fig_force_pdf),
+    ("beta_vs_eta", _scatters("Force-tail exponents", P, SE, _sel_main, "eta:beta_plus "
+                              "eta:beta_minus eta_star:beta_plus eta_star:beta_minus")),
+    ("force_network", fig_force_network),
+]
+
+
+def make_figures(runs, analysis, out_dir, formats=("png", "pdf")) -> tuple[list[Path], list[str]]:
+    """Draw every figure the data allow into out_dir/<stem>.<fmt> (out_dir is created).
+
+    runs: as from ``store.read_runs``; analysis: as from ``scaling.analyse`` (its ``table`` is
+    needed; e_max_points, e_max_fit, master may be None).  Returns (files written, notices):
+    "<stem>: skipped, <why>" per skipped figure, and one per figure drawn without its fit.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    files: list[Path] = []
+    try:
+        ctx = _Ctx(runs, analysis, plt)
+    except _Skip as why:
+        return files, [f"{stem}: skipped, {why}" for stem, _ in FIGURES]
+    for stem, draw in FIGURES:
+        before = set(plt.get_fignums())
+        try:
+            with np.errstate(all="ignore"):
+                _tidy_log_axes(fig := draw(ctx))
+                for fmt in formats:
+                    fig.savefig(out / f"{stem}.{fmt}", dpi=150)
+                    files.append(out / f"{stem}.{fmt}")
+        except _Skip as why:
+            ctx.notes.append(f"{stem}: skipped, {why}")
+        except (KeyError, ValueError, TypeError, IndexError, AttributeError,
+                ZeroDivisionError) as err:  # malformed data: skip this figure, keep going
+            ctx.notes.append(f"{stem}: skipped, unusable data ({type(err).__name__}: {err})")
+        finally:
+            for num in set(plt.get_fignums()) - before:
+                plt.close(num)
+    return files, ctx.notes
