@@ -83,7 +83,8 @@ def cmd_sweep(args) -> int:
                                scheduler=args.scheduler, workers=args.workers,
                                task_size=args.task_size,
                                with_configuration=args.configurations,
-                               retry_failed=args.retry_failed, time_limit_h=args.time_limit)
+                               retry_failed=args.retry_failed, time_limit_h=args.time_limit,
+                               order=args.order)
     except StoreLocked as err:
         print(f"jaxcompact: error: {err}", file=sys.stderr)
         return 2
@@ -307,6 +308,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="LocalCluster workers, one thread each (default: one per core)")
     sweep.add_argument("--task-size", type=int, default=None,
                        help="runs per Dask task (default 4 x batch)")
+    sweep.add_argument("--order", choices=("spread", "file"), default="spread",
+                       help="spread (default): points in bit-reversed order, so a campaign "
+                            "stopped early samples the whole grid evenly; file: as listed")
     sweep.add_argument("--configurations", action="store_true",
                        help="also store final positions, velocities, spins and contacts")
     sweep.add_argument("--retry-failed", action="store_true",

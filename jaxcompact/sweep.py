@@ -100,6 +100,14 @@ def load_sweep(path: str | Path, overrides: dict[str, Any] | None = None) -> Cam
     return Campaign(path.stem, text, scenes)
 
 
+def spread_order(n: int) -> list[int]:
+    """0..n-1 in bit-reversed (van der Corput) order: every prefix samples the whole range
+    evenly, so a campaign stopped early is a coarse version of the full grid rather than its
+    first rows."""
+    bits = max(1, (n - 1).bit_length())
+    return sorted(range(n), key=lambda i: int(f"{i:0{bits}b}"[::-1], 2))
+
+
 def group_by_shape(scenes: list[Scene]) -> list[list[Scene]]:
     """Scenes that can share one compiled batch, in campaign order."""
     from .batch import shape_key
@@ -173,8 +181,10 @@ def run_campaign(campaign: Campaign, out: str | Path, batch: int = 16,
                  workers: int | None = None, task_size: int | None = None,
                  with_configuration: bool = False, retry_failed: bool = False,
                  time_limit_h: float | None = None, progress: SweepProgress | None = None,
-                 log: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """Run every scene of ``campaign`` that ``out`` does not hold yet; returns a summary."""
+                 log: Callable[[str], None] | None = None,
+                 order: str = "spread") -> dict[str, Any]:
+    """Run every scene of ``campaign`` that ``out`` does not hold yet; returns a summary.
+    ``order``: "spread" (default; see :func:`spread_order`) or "file"."""
     from .store import CampaignStore, run_id
 
     log = log or (lambda msg: print(msg, file=sys.stderr))
@@ -182,12 +192,17 @@ def run_campaign(campaign: Campaign, out: str | Path, batch: int = 16,
         raise SceneError("--batch", f"must be >= 1, got {batch}")
     if executor not in ("local", "dask"):
         raise SceneError("--executor", f'must be "local" or "dask", got {executor!r}')
+    if order not in ("spread", "file"):
+        raise SceneError("--order", f'must be "spread" or "file", got {order!r}')
     attrs = {"campaign": campaign.name, "campaign_toml": campaign.text}
     store = CampaignStore(out, attrs, with_configuration=with_configuration)
     try:
         skip = {rid for rid, status in store.statuses.items()
                 if status == "done" or not retry_failed}
-        todo = [s for s in campaign.scenes if run_id(s) not in skip]
+        scenes = campaign.scenes
+        if order == "spread":
+            scenes = [scenes[i] for i in spread_order(len(scenes))]
+        todo = [s for s in scenes if run_id(s) not in skip]
         already = len(campaign.scenes) - len(todo)
         if already:
             log(f"resuming {out}: {already} of {len(campaign.scenes)} runs already stored")

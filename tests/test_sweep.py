@@ -362,3 +362,16 @@ def test_store_parts_merge_once_and_lock(tmp_path):
         # Campaigns store no configurations unless asked.
         assert "positions" not in fh["runs"][run_id(_fake_result(1).scene)]["final"]
     assert not list(tmp_path.glob(".c.h5.tmp-*"))
+
+
+def test_spread_order_samples_the_whole_grid_early():
+    from jaxcompact.sweep import load_sweep, spread_order
+
+    assert sorted(spread_order(275)) == list(range(275))
+    scenes = load_sweep("sweeps/table1_cpu.toml").scenes
+    first = [scenes[i] for i in spread_order(len(scenes))[:32]]
+    assert len({s.sigma_c_mpa for s in first}) == 11
+    assert len({s.pressure_mpa for s in first}) == 5
+    assert len({s.sigma_e_mpa for s in first}) == 5
+    # File order would have spent those 32 runs on the two lowest sigma_c.
+    assert len({s.sigma_c_mpa for s in scenes[:32]}) == 2
