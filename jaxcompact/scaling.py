@@ -515,3 +515,41 @@ def _collapses(t, notes: list[str]) -> dict[str, dict[str, float]]:
     else:
         notes.append("damping collapse: no runs that differ only in alpha_n")
     return out
+
+
+# --- slopes d e / d ln sigma_e ------------------------------------------------------------
+def master_slope_sigma_e(values: dict[str, float], e_span, eta_star_values) -> np.ndarray:
+    """d e / d ln sigma_e implied by the master curve: -1/2 (e_max - e_min) d e_r / d ln eta*
+    (eta* ~ sigma_e^-1/2), with e_r = u/(1 + u), u = a eta*^alpha + b eta*^beta."""
+    x = np.asarray(eta_star_values, np.float64)
+    a, b, alpha, beta = values["a"], values["b"], values["alpha"], values["beta"]
+    u = a * x**alpha + b * x**beta
+    de_r = (alpha * a * x**alpha + beta * b * x**beta) / (1.0 + u) ** 2
+    return -0.5 * np.asarray(e_span, np.float64) * de_r
+
+
+def sigma_e_slopes(analysis: Analysis) -> dict[str, np.ndarray]:
+    """Central finite differences of e between neighbouring sigma_e values of the campaign
+    at fixed (sigma_c, p) (usable main-family runs, one seed each), beside the master curve's
+    slope at the same point where the fit exists."""
+    t = analysis.table
+    rows = t["used"] & (t["family"] == "main")
+    out: dict[str, list] = {k: [] for k in ("sigma_c", "pressure", "sigma_e", "eta_star",
+                                            "fd_slope", "master_slope")}
+    for sc, p in sorted({(a, b) for a, b in zip(t["sigma_c"][rows], t["pressure"][rows],
+                                                 strict=True)}):
+        idx = np.flatnonzero(rows & (t["sigma_c"] == sc) & (t["pressure"] == p))
+        idx = idx[np.argsort(t["sigma_e"][idx])]
+        for lo, mid, hi in zip(idx, idx[1:], idx[2:], strict=False):
+            slope = ((t["void_ratio"][hi] - t["void_ratio"][lo])
+                     / math.log(t["sigma_e"][hi] / t["sigma_e"][lo]))
+            master = math.nan
+            if analysis.master is not None and analysis.e_max_fit is not None:
+                span = analysis.e_max_fit.e_max(p) - analysis.e_max_fit.e_min
+                master = float(master_slope_sigma_e(analysis.master.values, span,
+                                                    t["eta_star"][mid]))
+            for key, value in (("sigma_c", sc), ("pressure", p), ("sigma_e", t["sigma_e"][mid]),
+                               ("eta_star", t["eta_star"][mid]), ("fd_slope", slope),
+                               ("master_slope", master)):
+                out[key].append(value)
+    return {k: np.asarray(v, np.float64) for k, v in out.items()}

@@ -167,3 +167,24 @@ def test_export_command(quick, tmp_path):
     mesh = meshio.read(tmp_path / "particles.vtu")
     np.testing.assert_array_equal(mesh.points, runs[rid]["final"]["positions"])
     assert cli.main(["export", str(quick), "--run", "run-nope", "--vtk", str(tmp_path)]) == 2
+
+
+def test_master_slope_is_the_derivative_of_the_curve():
+    values = {"a": 0.3, "b": 2.0, "alpha": 0.4, "beta": 1.5}
+    x, h = np.geomspace(1e-4, 10, 9), 1e-5
+    e_r = scaling.master_curve_e_r
+    # eta* ~ sigma_e^-1/2: d/d ln sigma_e = -1/2 d/d ln eta*.
+    numeric = -0.5 * 0.7 * (e_r(values, x * np.exp(h)) - e_r(values, x * np.exp(-h))) / (2 * h)
+    np.testing.assert_allclose(scaling.master_slope_sigma_e(values, 0.7, x), numeric,
+                               rtol=1e-7)
+
+
+def test_sigma_e_slopes_are_central_differences():
+    runs = {}
+    for k, se in enumerate([500.0, 2236.0, 1e4, 44720.0, 2e5]):
+        for sc in (0.01, 1.0):
+            runs[f"r{k}{sc}"] = _run(sc, 0.1, sigma_e=se, e=1.2 - 0.03 * math.log(se) + sc)
+    slopes = scaling.sigma_e_slopes(scaling.analyse(runs, bootstrap=20))
+    assert len(slopes["fd_slope"]) == 6  # 3 interior sigma_e x 2 sigma_c
+    np.testing.assert_allclose(slopes["fd_slope"], -0.03, rtol=1e-12)
+    np.testing.assert_array_equal(np.unique(slopes["sigma_e"]), [2236.0, 1e4, 44720.0])
