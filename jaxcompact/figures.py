@@ -338,8 +338,22 @@ def fig_e_max_vs_p(ctx):
     if not pts or not len(pts.get("pressure", ())):
         raise _Skip("no e_max plateau estimates (too few plateau runs per pressure)")
     p, e, err = (np.asarray(pts[k], float) for k in ("pressure", "e_max", "error"))
-    fig, (ax,) = ctx.figure(1, 1, w=5.2, extra=0.4)
+    fig, (ax, ax2) = ctx.figure(1, 2, w=5.0, extra=0.4)
     ax.errorbar(p, e, yerr=np.nan_to_num(err), fmt="o", capsize=3, label=r"plateau $e_{\max}$")
+    # The plateau candidates against p_crit: with e_max set by p alone, each pressure's
+    # points lie on its own horizontal line whatever sigma_c^2/sigma_e is.
+    t = ctx.t
+    cand = ctx.main & (t["eta"] >= getattr(ctx.an, "settings", {}).get("plateau_min_eta", 1.0))
+    colours = _palette(ctx.plt, _levels(t["pressure"][cand]))
+    for pv, col in colours.items():
+        r = cand & (t["pressure"] == pv)
+        ax2.scatter(t["p_crit"][r], t["void_ratio"][r], s=28, edgecolors=[col], zorder=3,
+                    facecolors=[col if u else "none" for u in t["used"][r]],
+                    label=_param("pressure", pv))
+        if law is not None:
+            ax2.axhline(float(law.e_max(pv)), color=col, lw=1, ls="-")
+    _style_axes(ax2, LABELS["p_crit"], "$e$ (runs with $\\eta \\geq 1$)", logx=True)
+    ax2.legend(fontsize=7, title="colour: $p$; lines: law", title_fontsize=7)
     if law is not None:
         x = np.geomspace(p.min() / 2, p.max() * 2, 200)
         ax.plot(x, law.e_max(x), "k-", lw=1.2, label=(
