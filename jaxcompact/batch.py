@@ -65,6 +65,7 @@ class Member:
         self.rebuilds = 0
         self.reallocations = 0
         self.target = 0
+        self.needs_wide = False  # it outran the batch's skin, which was widened for it
 
 
 def _stack(trees):
@@ -122,7 +123,7 @@ class Batch:
         self.n = first.n_particles
         self.series_every = first.series_every
         self.physics = Physics.for_scene(first)
-        self.skin = first.skin
+        self.skin = self.base_skin = first.skin
         self.skin_increases = 0
         self.box0 = None
         self.capacity = 0
@@ -291,6 +292,9 @@ class Batch:
                                  f"{self.skin / 2:g} d in one step even with the widest "
                                  "skin: lower 'dt_factor'")
             return
+        for i in np.flatnonzero(too_fast):
+            if self.members[i] is not None:
+                self.members[i].needs_wide = True
         self.skin = min(2.0 * self.skin, MAX_SKIN)
         self.skin_increases += 1
         self.neighbor_fns = self._make_fns(self.box0, self.skin, self.capacity_multiplier)
@@ -298,6 +302,20 @@ class Batch:
         self._reallocate(grow=False)
         print(f"notice: a particle moved more than half the skin in one step; the batch's "
               f"skin widened to {self.skin:g} d", file=sys.stderr)
+
+    def _narrow_skin(self) -> None:
+        """Back to the scenes' own skin once every member that needed a wider one has left:
+        a wide skin multiplies every member's pair work, about as (1 + skin)^3, and the
+        slots are refilled with runs that do not need it."""
+        if self.skin == self.base_skin or self.states is None or any(
+                m is not None and m.needs_wide for m in self.members):
+            return
+        self.skin = self.base_skin
+        self.neighbor_fns = self._make_fns(self.box0, self.skin, self.capacity_multiplier)
+        self.advance = self._make_advance(self.physics, self.skin, self.width)
+        self._reallocate(grow=False)
+        print(f"notice: the runs that needed a wider skin have left; the batch's skin is "
+              f"back to {self.skin:g} d", file=sys.stderr)
 
     # --- host loop --------------------------------------------------------------------
     def _snapshots(self, which) -> dict[int, dict[str, Any]]:
@@ -371,6 +389,7 @@ class Batch:
 
     def run(self) -> None:
         while True:
+            self._narrow_skin()
             self._fill()
             active = [i for i, m in enumerate(self.members) if m is not None]
             if not active:

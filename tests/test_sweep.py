@@ -136,7 +136,10 @@ def test_failing_member_is_isolated(tmp_path, runs):
             fh.attrs["box_m"] = config["box"] * scene.diameter_m
         members.append(scene.replace(initial_state=str(file)))
     results = []
-    Batch(members, 3, results.append).run()
+    batch = Batch(members, 3, results.append)
+    batch.run()
+    # The skin was widened for the violent member, and narrowed again once it had failed.
+    assert batch.skin_increases > 0 and batch.skin == batch.base_skin
     found = by_seed(results)
     assert found[7].scalars["status"] == "failed"
     assert "skin" in found[7].scalars["failure"]
