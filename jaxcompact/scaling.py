@@ -529,27 +529,31 @@ def master_slope_sigma_e(values: dict[str, float], e_span, eta_star_values) -> n
 
 
 def sigma_e_slopes(analysis: Analysis) -> dict[str, np.ndarray]:
-    """Central finite differences of e between neighbouring sigma_e values of the campaign
-    at fixed (sigma_c, p) (usable main-family runs, one seed each), beside the master curve's
-    slope at the same point where the fit exists."""
+    """Finite differences of e between neighbouring sigma_e values of the campaign at fixed
+    (sigma_c, p) (usable main-family runs, one seed each), placed at the geometric mean of
+    the two sigma_e, beside the master curve's slope there where the fit exists."""
     t = analysis.table
     rows = t["used"] & (t["family"] == "main")
     out: dict[str, list] = {k: [] for k in ("sigma_c", "pressure", "sigma_e", "eta_star",
                                             "fd_slope", "master_slope")}
+    grid = np.unique(t["sigma_e"][t["family"] == "main"])
     for sc, p in sorted({(a, b) for a, b in zip(t["sigma_c"][rows], t["pressure"][rows],
                                                  strict=True)}):
         idx = np.flatnonzero(rows & (t["sigma_c"] == sc) & (t["pressure"] == p))
         idx = idx[np.argsort(t["sigma_e"][idx])]
-        for lo, mid, hi in zip(idx, idx[1:], idx[2:], strict=False):
+        for lo, hi in zip(idx, idx[1:], strict=False):
+            step = np.searchsorted(grid, t["sigma_e"][hi]) - np.searchsorted(grid, t["sigma_e"][lo])
+            if step != 1:
+                continue  # not neighbours on the campaign's grid
+            sigma_e = math.sqrt(t["sigma_e"][lo] * t["sigma_e"][hi])
+            x = sc / math.sqrt(p * sigma_e)
             slope = ((t["void_ratio"][hi] - t["void_ratio"][lo])
                      / math.log(t["sigma_e"][hi] / t["sigma_e"][lo]))
             master = math.nan
             if analysis.master is not None and analysis.e_max_fit is not None:
                 span = analysis.e_max_fit.e_max(p) - analysis.e_max_fit.e_min
-                master = float(master_slope_sigma_e(analysis.master.values, span,
-                                                    t["eta_star"][mid]))
-            for key, value in (("sigma_c", sc), ("pressure", p), ("sigma_e", t["sigma_e"][mid]),
-                               ("eta_star", t["eta_star"][mid]), ("fd_slope", slope),
-                               ("master_slope", master)):
+                master = float(master_slope_sigma_e(analysis.master.values, span, x))
+            for key, value in (("sigma_c", sc), ("pressure", p), ("sigma_e", sigma_e),
+                               ("eta_star", x), ("fd_slope", slope), ("master_slope", master)):
                 out[key].append(value)
     return {k: np.asarray(v, np.float64) for k, v in out.items()}

@@ -179,12 +179,18 @@ def test_master_slope_is_the_derivative_of_the_curve():
                                rtol=1e-7)
 
 
-def test_sigma_e_slopes_are_central_differences():
+def test_sigma_e_slopes_are_neighbour_differences():
+    grid = [500.0, 2236.0, 1e4, 44720.0, 2e5]
     runs = {}
-    for k, se in enumerate([500.0, 2236.0, 1e4, 44720.0, 2e5]):
+    for k, se in enumerate(grid):
         for sc in (0.01, 1.0):
-            runs[f"r{k}{sc}"] = _run(sc, 0.1, sigma_e=se, e=1.2 - 0.03 * math.log(se) + sc)
+            if (k, sc) != (2, 1.0):  # a gap: 2236 and 44720 are not neighbours
+                runs[f"r{k}{sc}"] = _run(sc, 0.1, sigma_e=se,
+                                         e=1.2 - 0.03 * math.log(se) + sc)
     slopes = scaling.sigma_e_slopes(scaling.analyse(runs, bootstrap=20))
-    assert len(slopes["fd_slope"]) == 6  # 3 interior sigma_e x 2 sigma_c
+    assert len(slopes["fd_slope"]) == 4 + 2
     np.testing.assert_allclose(slopes["fd_slope"], -0.03, rtol=1e-12)
-    np.testing.assert_array_equal(np.unique(slopes["sigma_e"]), [2236.0, 1e4, 44720.0])
+    mids = np.sqrt(np.multiply(grid[:-1], grid[1:]))
+    np.testing.assert_allclose(np.unique(slopes["sigma_e"]), mids, rtol=1e-12)
+    np.testing.assert_allclose(slopes["eta_star"],
+                               slopes["sigma_c"] / np.sqrt(0.1 * slopes["sigma_e"]))
