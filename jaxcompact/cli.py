@@ -219,8 +219,13 @@ def cmd_fit(args) -> int:
         m = analysis.master.to_json()
         print(f"master curve ({m['n_points']} runs, R^2 in ln s = {m['r2_log_s']:.3f}, "
               f"{level} bootstrap CIs)")
-        for key in ("A", "alpha", "beta", "eta_star_m", "s_m"):
-            print(f"  {key:<11s} {_ci(m[key])}")
+        if "single_power_law" in m:
+            law = m["single_power_law"]
+            print(f"  the two laws merged: s = 1/(c eta*^alpha), alpha = {law['exponent']:.4g}, "
+                  f"c = {law['amplitude']:.4g}")
+        else:
+            for key in ("A", "alpha", "beta", "eta_star_m", "s_m"):
+                print(f"  {key:<11s} {_ci(m[key])}")
     for name, entry in analysis.collapse.items():
         print(f"collapse    {name:<42s} {entry['value']:.3f}  (n = {entry['n']})")
     for note in analysis.notes:

@@ -148,6 +148,11 @@ class MasterFit:
                for k in keys}
         out.update({"a": self.values["a"], "b": self.values["b"], "r2_log_s": self.r2,
                     "rms_log_s": math.sqrt(self.loss), "n_points": self.n_points})
+        if not math.isfinite(self.values["alpha"]):
+            # The two laws merged: what the data support is one law, s = 1/(c eta*^alpha).
+            log_a, log_b, alpha = (float(x) for x in self.params[:3])
+            out["single_power_law"] = {"exponent": alpha,
+                                       "amplitude": math.exp(np.logaddexp(log_a, log_b))}
         return out
 
 
@@ -552,7 +557,12 @@ def sigma_e_slopes(analysis: Analysis) -> dict[str, np.ndarray]:
             master = math.nan
             if analysis.master is not None and analysis.e_max_fit is not None:
                 span = analysis.e_max_fit.e_max(p) - analysis.e_max_fit.e_min
-                master = float(master_slope_sigma_e(analysis.master.values, span, x))
+                values = analysis.master.values
+                law = analysis.master.to_json().get("single_power_law")
+                if law is not None:  # merged laws: the one law the data support
+                    values = {"a": law["amplitude"], "b": 0.0, "alpha": law["exponent"],
+                              "beta": law["exponent"]}
+                master = float(master_slope_sigma_e(values, span, x))
             for key, value in (("sigma_c", sc), ("pressure", p), ("sigma_e", sigma_e),
                                ("eta_star", x), ("fd_slope", slope), ("master_slope", master)):
                 out[key].append(value)

@@ -194,3 +194,13 @@ def test_sigma_e_slopes_are_neighbour_differences():
     np.testing.assert_allclose(np.unique(slopes["sigma_e"]), mids, rtol=1e-12)
     np.testing.assert_allclose(slopes["eta_star"],
                                slopes["sigma_c"] / np.sqrt(0.1 * slopes["sigma_e"]))
+
+
+def test_merged_master_curve_reports_one_law():
+    params = np.array([math.log(3.0), math.log(1.0), 0.8, -40.0])  # beta = alpha + e^-40
+    values = scaling.derived(params)
+    assert all(math.isnan(v) for v in values.values())
+    fit = scaling.MasterFit(params, values, dict.fromkeys(values, (math.nan, math.nan)),
+                            0.1, 0.9, np.zeros(3), 0.0, 3)
+    law = fit.to_json()["single_power_law"]
+    assert law["exponent"] == 0.8 and law["amplitude"] == pytest.approx(4.0)
