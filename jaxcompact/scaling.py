@@ -542,6 +542,13 @@ def sigma_e_slopes(analysis: Analysis) -> dict[str, np.ndarray]:
     out: dict[str, list] = {k: [] for k in ("sigma_c", "pressure", "sigma_e", "eta_star",
                                             "fd_slope", "master_slope")}
     grid = np.unique(t["sigma_e"][t["family"] == "main"])
+    values = None
+    if analysis.master is not None and analysis.e_max_fit is not None:
+        values = analysis.master.values
+        law = analysis.master.to_json().get("single_power_law")
+        if law is not None:  # merged laws: the one law the data support
+            values = {"a": law["amplitude"], "b": 0.0, "alpha": law["exponent"],
+                      "beta": law["exponent"]}
     for sc, p in sorted({(a, b) for a, b in zip(t["sigma_c"][rows], t["pressure"][rows],
                                                  strict=True)}):
         idx = np.flatnonzero(rows & (t["sigma_c"] == sc) & (t["pressure"] == p))
@@ -555,13 +562,8 @@ def sigma_e_slopes(analysis: Analysis) -> dict[str, np.ndarray]:
             slope = ((t["void_ratio"][hi] - t["void_ratio"][lo])
                      / math.log(t["sigma_e"][hi] / t["sigma_e"][lo]))
             master = math.nan
-            if analysis.master is not None and analysis.e_max_fit is not None:
+            if values is not None:
                 span = analysis.e_max_fit.e_max(p) - analysis.e_max_fit.e_min
-                values = analysis.master.values
-                law = analysis.master.to_json().get("single_power_law")
-                if law is not None:  # merged laws: the one law the data support
-                    values = {"a": law["amplitude"], "b": 0.0, "alpha": law["exponent"],
-                              "beta": law["exponent"]}
                 master = float(master_slope_sigma_e(values, span, x))
             for key, value in (("sigma_c", sc), ("pressure", p), ("sigma_e", sigma_e),
                                ("eta_star", x), ("fd_slope", slope), ("master_slope", master)):

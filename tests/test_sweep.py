@@ -194,6 +194,8 @@ def test_killed_sweep_resumes_without_loss_or_duplicates(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
+    # Killed by the signal, not ended on its own: the kill really came mid-sweep.
+    assert proc.returncode == -signal.SIGKILL
     before = read_runs(out)  # opens: whatever the kill interrupted, the file is complete
     # At least one run was stored before the kill and at least one was still in flight
     # (the loop above can time out with none, and a slow kill can come after the last).
