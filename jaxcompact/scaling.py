@@ -74,6 +74,14 @@ def _minimise(loss, x0, iterations: int = 300):
     return x, loss(x)
 
 
+def _each(fit, rows, *shared):
+    """fit(*row, *shared) for every row, one after another (lax.map), not vmapped: under
+    vmap the line search's while_loop runs until every lane is done, and on some batches
+    (seen on 100 e_max bootstrap draws of a real campaign) that point never came, while
+    each fit alone ends in milliseconds."""
+    return _jax().lax.map(lambda row: fit(*row, *shared), rows)
+
+
 # --- master curve ----------------------------------------------------------------------
 def master_log_s(params, log_eta_star):
     """ln s of the master curve at ln eta*, params = (ln a, ln b, alpha, v)."""
@@ -112,8 +120,9 @@ def _master_fitter(iterations: int):
 
         return _minimise(loss, x0, iterations)
 
-    # Starts x resamples: vmapped over both.
-    return jax.jit(jax.vmap(fit, in_axes=(0, None, None, 0)))
+    # One fit per (start or resample, weights) row.
+    return jax.jit(lambda x0, log_eta, log_s, weights: _each(
+        lambda x, w, le, ls: fit(x, le, ls, w), (x0, weights), log_eta, log_s))
 
 
 def _starts(log_eta, log_s, count: int, rng) -> np.ndarray:
@@ -230,8 +239,9 @@ def _e_max_fitter(iterations: int):
 
         return _minimise(loss, x0, iterations)
 
-    # One compilation per number of pressures; bootstrap draws are vmapped.
-    return jax.jit(fit), jax.jit(jax.vmap(fit, in_axes=(0, None, 0)))
+    # One compilation per number of pressures; the second fits each bootstrap draw.
+    return jax.jit(fit), jax.jit(lambda x0, lp, y: _each(
+        lambda x, yy, lpp: fit(x, lpp, yy), (x0, y), lp))
 
 
 def _e_max_start(lp, y) -> list[float]:

@@ -68,3 +68,27 @@ def test_e_max_law_does_not_depend_on_the_reference_pressure():
                                       * np.log(other.p_ref_mpa / 0.01))
         assert other.delta_e == pytest.approx(expected, rel=1e-6)
     assert fits[0].delta_e == pytest.approx(0.9, abs=0.05)
+
+
+def test_e_max_bootstrap_fits_each_draw_as_it_would_be_fitted_alone():
+    # Three plateaus from the reduced campaign; 100 draws of them once left a vmapped
+    # L-BFGS line search running for ever. Now each draw is fitted on its own.
+    from jaxcompact.scaling import _e_max_ci, _e_max_fitter, _e_max_start
+
+    plateaus = {"pressure": np.array([0.05, 0.1, 1.0]),
+                "e_max": np.array([1.64373747, 1.66138562, 1.61463175]),
+                "error": np.array([0.01260312, 0.00963711, 0.00576351])}
+    e_min, level = 0.9385826218712381, 0.9
+    ci = _e_max_ci(plateaus, e_min, 0.01, bootstrap=100, level=level, seed=0)
+    point = fit_e_max(plateaus["pressure"], plateaus["e_max"], e_min)
+    assert ci["delta_e"][0] < point.delta_e < ci["delta_e"][1]
+    assert ci["C"][0] < point.C < ci["C"][1]
+    lp = np.log(plateaus["pressure"] / 0.01)
+    draws = plateaus["e_max"] - e_min + plateaus["error"] * np.random.default_rng(
+        0).standard_normal((100, 3))
+    x0 = np.array([_e_max_start(lp, d) for d in draws])
+    single, mapped = _e_max_fitter(500)
+    together, _ = mapped(x0, lp, draws)
+    alone = np.array([np.asarray(single(x, lp, d)[0])
+                      for x, d in zip(x0, draws, strict=True)])
+    np.testing.assert_allclose(np.asarray(together), alone, rtol=1e-9, atol=1e-12)
