@@ -242,7 +242,20 @@ def _master(ctx, axes, stem):
     if stem == "e_r_vs_eta_star":
         from jaxcompact.scaling import master_curve_e_r
 
-        ax.plot(x, master_curve_e_r(v, x), "k-", lw=1.2, label="master curve")
+        e_r = master_curve_e_r(v, x)
+        ax.plot(x, e_r, "k-", lw=1.2, label="master curve")
+        if len(axes) > 1 and (law := getattr(ctx.an, "e_max_fit", None)) is not None:
+            # phi_r of the same curve depends on p through e_max(p): one line per pressure.
+            e_min = law.e_min
+            colours = _palette(ctx.plt, _levels(ctx.t["pressure"][ctx.main]))
+            for p, c in colours.items():
+                e_max = float(law.e_max(p))
+                phi = 1 / (1 + e_min + e_r * (e_max - e_min))
+                lo_phi, hi_phi = 1 / (1 + e_max), 1 / (1 + e_min)
+                axes[1].plot(x, (phi - lo_phi) / (hi_phi - lo_phi), "-", color=c, lw=0.9)
+            axes[1].set_xlim(lo, hi)
+            axes[1].plot([], [], "k-", lw=0.9, label="master curve at each $p$")
+            axes[1].legend(fontsize=7, loc="best")
     else:
         ax.plot(x, 1 / (a_law + b_law), "k-", lw=1.2, label=rf"$1/s = a\,\eta^{{*\alpha}} + "
                 rf"b\,\eta^{{*\beta}}$ ($R^2$ = {getattr(m, 'r2', math.nan):.3f})")
