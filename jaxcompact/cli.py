@@ -400,6 +400,11 @@ def main(argv: list[str] | None = None) -> int:
     except (FileNotFoundError, ValueError, OSError) as err:
         print(f"jaxcompact: error: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        # Finished runs are already stored; a sweep rerun resumes from them.
+        print("jaxcompact: interrupted (stored runs are kept; rerun the same command to "
+              "resume)", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":
