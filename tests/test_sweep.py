@@ -189,6 +189,8 @@ def test_killed_sweep_resumes_without_loss_or_duplicates(tmp_path):
         while _stored(out) < 1 and time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.2)
         assert proc.poll() is None, "the sweep ended before it could be killed"
+        seen = _stored(out)
+        assert seen >= 1, "no run was stored within 300 s"
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
     finally:
@@ -197,9 +199,10 @@ def test_killed_sweep_resumes_without_loss_or_duplicates(tmp_path):
     # Killed by the signal, not ended on its own: the kill really came mid-sweep.
     assert proc.returncode == -signal.SIGKILL
     before = read_runs(out)  # opens: whatever the kill interrupted, the file is complete
-    # At least one run was stored before the kill and at least one was still in flight
-    # (the loop above can time out with none, and a slow kill can come after the last).
-    assert 1 <= len(before) < 6
+    # Every run stored when the kill came survives it ...
+    assert len(before) >= seen
+    # ... and the kill left work to resume (the sweep had not ended, see above).
+    assert len(before) < 6
     done = subprocess.run(_sweep_cmd(sweep, out), capture_output=True, text=True, env=env)
     assert done.returncode == 0, done.stderr
     assert f"{len(before)} of 6 runs already stored" in done.stderr
