@@ -568,7 +568,7 @@ def sigma_e_slopes(analysis: Analysis) -> dict[str, np.ndarray]:
             if step != 1:
                 continue  # not neighbours on the campaign's grid
             sigma_e = math.sqrt(t["sigma_e"][lo] * t["sigma_e"][hi])
-            x = sc / math.sqrt(p * sigma_e)
+            x = float(eta_star(sc, p, sigma_e))
             slope = ((t["void_ratio"][hi] - t["void_ratio"][lo])
                      / math.log(t["sigma_e"][hi] / t["sigma_e"][lo]))
             master = math.nan
