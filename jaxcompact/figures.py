@@ -232,13 +232,9 @@ def _master(ctx, axes, stem):
     its two power laws and the crossover (where the laws have not merged into one)."""
     if (m := getattr(ctx.an, "master", None)) is None:
         return ctx.notes.append(f"{stem}: drawn without the master curve (no fit)")
-    v, ax = dict(m.values), axes[0]
-    if not all(math.isfinite(v[k]) for k in ("a", "b", "alpha", "beta")) and hasattr(m, "params"):
-        log_a, log_b, alpha, w = (float(q) for q in m.params)  # the optimum itself
-        v.update(a=math.exp(log_a), b=math.exp(log_b), alpha=alpha, beta=alpha + math.exp(w))
+    v, ax = {**m.values, **m.curve()}, axes[0]
     (lo, hi), (ylo, yhi) = ax.get_xlim(), ax.get_ylim()
     x = np.geomspace(lo, hi, 200)
-    a_law, b_law = v["a"] * x ** v["alpha"], v["b"] * x ** v["beta"]
     if stem == "e_r_vs_eta_star":
         from jaxcompact.scaling import master_curve_e_r
 
@@ -256,20 +252,24 @@ def _master(ctx, axes, stem):
             axes[1].set_xlim(lo, hi)
             axes[1].plot([], [], "k-", lw=0.9, label="master curve at each $p$")
             axes[1].legend(fontsize=7, loc="best")
+    elif m.merged:  # one law: splitting it into two would draw an arbitrary split
+        ax.plot(x, 1 / (v["a"] * x ** v["alpha"]), "k-", lw=1.2, label=(
+            rf"$s = 1/(c\,\eta^{{*\alpha}})$, $c = {_g(v['a'])}$, $\alpha = {v['alpha']:.3g}$ "
+            rf"($R^2$ = {m.r2:.3f})"))
+        ax.set_ylim(ylo, yhi)
+        ax.plot([], [], " ", label="no crossover: the two laws merged")
     else:
+        a_law, b_law = v["a"] * x ** v["alpha"], v["b"] * x ** v["beta"]
         ax.plot(x, 1 / (a_law + b_law), "k-", lw=1.2, label=rf"$1/s = a\,\eta^{{*\alpha}} + "
-                rf"b\,\eta^{{*\beta}}$ ($R^2$ = {getattr(m, 'r2', math.nan):.3f})")
+                rf"b\,\eta^{{*\beta}}$ ($R^2$ = {m.r2:.3f})")
         ax.plot(x, 1 / a_law, "k--", lw=0.8,
                 label=rf"$s = 1/(a\,\eta^{{*\alpha}})$, $\alpha = {v['alpha']:.3g}$")
         ax.plot(x, 1 / b_law, "k:", lw=1.0,
                 label=rf"$s = 1/(b\,\eta^{{*\beta}})$, $\beta = {v['beta']:.3g}$")
-        if math.isfinite(v["eta_star_m"]) and math.isfinite(v["s_m"]):
-            ax.plot([v["eta_star_m"]], [v["s_m"]], "r*", ms=12, zorder=4, label=(
-                rf"crossover $(\eta^*_m, s_m) = ({_g(v['eta_star_m'])}, {_g(v['s_m'])})$"))
-            ax.set_ylim(min(ylo, v["s_m"] / 2), max(yhi, v["s_m"] * 2))
-        else:
-            ax.set_ylim(ylo, yhi)
-            ax.plot([], [], " ", label="no crossover: the two laws merged")
+        # derived() gives a finite crossover whenever the laws have not merged.
+        ax.plot([v["eta_star_m"]], [v["s_m"]], "r*", ms=12, zorder=4, label=(
+            rf"crossover $(\eta^*_m, s_m) = ({_g(v['eta_star_m'])}, {_g(v['s_m'])})$"))
+        ax.set_ylim(min(ylo, v["s_m"] / 2), max(yhi, v["s_m"] * 2))
     ax.set_xlim(lo, hi)
     ax.legend(fontsize=7, loc="best")
 

@@ -157,12 +157,24 @@ class MasterFit:
                for k in keys}
         out.update({"a": self.values["a"], "b": self.values["b"], "r2_log_s": self.r2,
                     "rms_log_s": math.sqrt(self.loss), "n_points": self.n_points})
-        if not math.isfinite(self.values["alpha"]):
-            # The two laws merged: what the data support is one law, s = 1/(c eta*^alpha).
-            log_a, log_b, alpha = (float(x) for x in self.params[:3])
-            out["single_power_law"] = {"exponent": alpha,
-                                       "amplitude": math.exp(np.logaddexp(log_a, log_b))}
+        if self.merged:
+            law = self.curve()
+            out["single_power_law"] = {"exponent": law["alpha"], "amplitude": law["a"]}
         return out
+
+    @property
+    def merged(self) -> bool:
+        """The two laws merged (beta = alpha to rounding): no crossover exists."""
+        return not math.isfinite(self.values["alpha"])
+
+    def curve(self) -> dict[str, float]:
+        """(a, b, alpha, beta) of 1/s = a eta*^alpha + b eta*^beta to draw or differentiate.
+        Merged laws give the one law the data support, s = 1/(a eta*^alpha) with b = 0."""
+        if not self.merged:
+            return {k: self.values[k] for k in ("a", "b", "alpha", "beta")}
+        log_a, log_b, alpha = (float(x) for x in self.params[:3])
+        return {"a": math.exp(np.logaddexp(log_a, log_b)), "b": 0.0, "alpha": alpha,
+                "beta": alpha}
 
 
 def fit_master_curve(eta_star_values, s_values, starts: int = 8, bootstrap: int = 400,
@@ -554,11 +566,7 @@ def sigma_e_slopes(analysis: Analysis) -> dict[str, np.ndarray]:
     grid = np.unique(t["sigma_e"][t["family"] == "main"])
     values = None
     if analysis.master is not None and analysis.e_max_fit is not None:
-        values = analysis.master.values
-        law = analysis.master.to_json().get("single_power_law")
-        if law is not None:  # merged laws: the one law the data support
-            values = {"a": law["amplitude"], "b": 0.0, "alpha": law["exponent"],
-                      "beta": law["exponent"]}
+        values = analysis.master.curve()
     for sc, p in sorted({(a, b) for a, b in zip(t["sigma_c"][rows], t["pressure"][rows],
                                                  strict=True)}):
         idx = np.flatnonzero(rows & (t["sigma_c"] == sc) & (t["pressure"] == p))

@@ -204,3 +204,10 @@ def test_merged_master_curve_reports_one_law():
                             0.1, 0.9, np.zeros(3), 0.0, 3)
     law = fit.to_json()["single_power_law"]
     assert law["exponent"] == 0.8 and law["amplitude"] == pytest.approx(4.0)
+    assert fit.merged and fit.curve() == {"a": law["amplitude"], "b": 0.0, "alpha": 0.8,
+                                          "beta": 0.8}
+    # The one law is the optimum's own two laws summed: slopes drawn from either agree.
+    x = np.geomspace(1e-4, 1.0, 7)
+    optimum = {"a": 3.0, "b": 1.0, "alpha": 0.8, "beta": 0.8 + math.exp(-40.0)}
+    np.testing.assert_allclose(scaling.master_slope_sigma_e(fit.curve(), 0.5, x),
+                               scaling.master_slope_sigma_e(optimum, 0.5, x), rtol=1e-12)
