@@ -57,21 +57,30 @@ def p_crit(sigma_c, sigma_e):
 
 # --- optimisation ----------------------------------------------------------------------
 def _minimise(loss, x0, iterations: int = 300):
-    """L-BFGS (optax) from x0 for a fixed number of iterations; jit- and vmap-friendly."""
+    """L-BFGS (optax) from x0 for a fixed number of iterations; jit- and vmap-friendly.
+    Returns the best finite point met: once an exactly determined fit (two plateaus, two
+    parameters) reaches zero loss, L-BFGS's curvature pairs are 0/0 and later iterates
+    can wander off to nonsense (seen: Delta_e = 1e-10, C = -5.6 on a real campaign)."""
     jax = _jax()
+    import jax.numpy as jnp
     import optax
 
     opt = optax.lbfgs()
     value_and_grad = optax.value_and_grad_from_state(loss)
 
     def body(carry, _):
-        x, state = carry
+        x, state, best_x, best_v = carry
         value, grad = value_and_grad(x, state=state)
+        better = jnp.isfinite(value) & (value < best_v)
+        best_x, best_v = jnp.where(better, x, best_x), jnp.where(better, value, best_v)
         updates, state = opt.update(grad, state, x, value=value, grad=grad, value_fn=loss)
-        return (optax.apply_updates(x, updates), state), None
+        return (optax.apply_updates(x, updates), state, best_x, best_v), None
 
-    (x, _), _ = jax.lax.scan(body, (x0, opt.init(x0)), None, length=iterations)
-    return x, loss(x)
+    start = (x0, opt.init(x0), x0, jnp.asarray(jnp.inf, x0.dtype))
+    (x, _, best_x, best_v), _ = jax.lax.scan(body, start, None, length=iterations)
+    last = loss(x)
+    better = jnp.isfinite(last) & (last < best_v)
+    return jnp.where(better, x, best_x), jnp.where(better, last, best_v)
 
 
 def _each(fit, rows, *shared):

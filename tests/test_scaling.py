@@ -70,6 +70,19 @@ def test_e_max_law_does_not_depend_on_the_reference_pressure():
     assert fits[0].delta_e == pytest.approx(0.9, abs=0.05)
 
 
+def test_two_plateau_e_max_fit_is_the_exact_solution():
+    # Two plateaus of a real campaign fix (Delta_e, C) exactly; L-BFGS used to reach zero
+    # loss and then wander off to Delta_e = 1e-10, C = -5.6 with a loss of 0.5.
+    p, e_min = np.array([0.05, 0.1]), 0.9385826218712381
+    e_max = np.array([1.6474376622359193, 1.6521522332362135])
+    lp, inv = np.log(p / 0.01), 1.0 / (e_max - e_min)
+    c = (inv[1] - inv[0]) / (lp[1] - lp[0])  # 1/(e_max - e_min) = 1/Delta_e + C ln(p/p_ref)
+    fit = fit_e_max(p, e_max, e_min)
+    assert fit.delta_e == pytest.approx(1.0 / (inv[0] - c * lp[0]), rel=1e-9)
+    assert fit.C == pytest.approx(c, rel=1e-6)
+    assert fit.loss < 1e-20
+
+
 def test_e_max_bootstrap_fits_each_draw_as_it_would_be_fitted_alone():
     # Three plateaus from the reduced campaign; 100 draws of them once left a vmapped
     # L-BFGS line search running for ever. Now each draw is fitted on its own.
