@@ -59,8 +59,9 @@ def p_crit(sigma_c, sigma_e):
 def _minimise(loss, x0, iterations: int = 300):
     """L-BFGS (optax) from x0 for a fixed number of iterations; jit- and vmap-friendly.
     Returns the best finite point met: once an exactly determined fit (two plateaus, two
-    parameters) reaches zero loss, L-BFGS's curvature pairs are 0/0 and later iterates
-    can wander off to nonsense (seen: Delta_e = 1e-10, C = -5.6 on a real campaign)."""
+    parameters) reaches zero loss, later L-BFGS iterates (vanishing gradients in the
+    curvature pairs) can wander off to nonsense: Delta_e = 1e-10, C = -5.6 on a real
+    campaign."""
     jax = _jax()
     import jax.numpy as jnp
     import optax
