@@ -361,10 +361,12 @@ def fig_e_max_vs_p(ctx):
     for pv, col in colours.items():
         r = cand & (t["pressure"] == pv)
         ax2.scatter(t["p_crit"][r], t["void_ratio"][r], s=28, edgecolors=[col], zorder=3,
-                    facecolors=[col if u else "none" for u in t["used"][r]],
-                    label=_param("pressure", pv))
+                    facecolors=[col if u else "none" for u in t["used"][r]])
+        # A proxy, so the legend shows the colour, not whether the first run was flagged.
+        ax2.scatter([], [], s=28, color=col, label=_param("pressure", pv))
         if law is not None:
             ax2.axhline(float(law.e_max(pv)), color=col, lw=1, ls="-")
+    ax2.scatter([], [], s=28, facecolors="none", edgecolors="k", label="flagged (open)")
     _style_axes(ax2, LABELS["p_crit"], "$e$ (runs with $\\eta \\geq 1$)", logx=True)
     ax2.legend(fontsize=7, title="colour: $p$; lines: law", title_fontsize=7)
     if law is not None:
