@@ -92,14 +92,18 @@ def _tidy_log_axes(fig):
                     lambda v, _: f"${_g(v)}$" if f"{v:.1e}"[:3] in ("2.0", "5.0") else ""))
 
 
-def _legend(fig, entries, title, flagged=None):
-    """A legend right of the panels: entries (label, Line2D keywords), then `flagged`."""
+def _handles(entries, flagged=None):
+    """Legend handles: entries (label, Line2D keywords), then `flagged`."""
     from matplotlib.lines import Line2D
 
-    handles = [Line2D([], [], label=label, **kw)
-               for label, kw in entries + ([flagged] if flagged else [])]
-    fig.legend(handles=handles, loc="outside right upper", title=title, fontsize=8,
-               title_fontsize=8, frameon=False)
+    return [Line2D([], [], label=label, **kw)
+            for label, kw in entries + ([flagged] if flagged else [])]
+
+
+def _legend(fig, entries, title, flagged=None):
+    """A legend right of the panels."""
+    fig.legend(handles=_handles(entries, flagged), loc="outside right upper", title=title,
+               fontsize=8, title_fontsize=8, frameon=False)
 
 
 class _Ctx:
@@ -362,13 +366,14 @@ def fig_e_max_vs_p(ctx):
         r = cand & (t["pressure"] == pv)
         ax2.scatter(t["p_crit"][r], t["void_ratio"][r], s=28, edgecolors=[col], zorder=3,
                     facecolors=[col if u else "none" for u in t["used"][r]])
-        # A proxy, so the legend shows the colour, not whether the first run was flagged.
-        ax2.scatter([], [], s=28, color=col, label=_param("pressure", pv))
         if law is not None:
             ax2.axhline(float(law.e_max(pv)), color=col, lw=1, ls="-")
-    ax2.scatter([], [], s=28, facecolors="none", edgecolors="k", label="flagged (open)")
     _style_axes(ax2, LABELS["p_crit"], "$e$ (runs with $\\eta \\geq 1$)", logx=True)
-    ax2.legend(fontsize=7, title="colour: $p$; lines: law", title_fontsize=7)
+    # Handles of their own: a scatter's label would copy the style of its first run.
+    entries = [(_param("pressure", pv), {"ls": "", "marker": "o", "color": col})
+               for pv, col in colours.items()]
+    ax2.legend(handles=_handles(entries, ctx.flag(cand, FLAG_MARKER)), fontsize=7,
+               title="colour: $p$; lines: law", title_fontsize=7)
     if law is not None:
         x = np.geomspace(p.min() / 2, p.max() * 2, 200)
         ax.plot(x, law.e_max(x), "k-", lw=1.2, label=(
