@@ -27,11 +27,18 @@ jax.config.update("jax_enable_x64", True)
 class Physics(NamedTuple):
     """Which terms exist in the compiled program (static, hashable)."""
 
-    friction: bool = True  # tangential springs with history; also switches rotation on
+    friction: bool = True  # tangential springs with history between particles
     adhesion: bool = True  # constant pull f_c between touching particles
     wall_adhesion: bool = True  # the same pull between particles and walls
     damping: bool = True  # viscous normal damping
     moving_walls: bool = True  # pressure-driven walls; False: walls never move
+    wall_friction: bool = True  # tangential springs between particles and walls
+    predicted_damping: bool = True  # damping at predicted end-of-step velocities
+
+    @property
+    def rotation(self) -> bool:
+        """Particles spin only where some contact carries a tangential force."""
+        return self.friction or self.wall_friction
 
     @classmethod
     def for_scene(cls, scene) -> Physics:
@@ -42,6 +49,8 @@ class Physics(NamedTuple):
             wall_adhesion=fc_on and scene.wall_adhesion,
             damping=scene.alpha_n > 0,
             moving_walls=scene.walls == "pressure",
+            wall_friction=scene.wall_friction > 0,
+            predicted_damping=scene.damping_velocity == "predicted",
         )
 
 
@@ -103,6 +112,7 @@ def contact_law(
     friction: bool,
     adhesion: bool,
     damping: bool,
+    gap_rate=None,
 ):
     """Forces of a batch of contacts.
 
@@ -113,6 +123,10 @@ def contact_law(
       history: (3, ...) tangential spring elongation xi from the previous step (or None
         when ``friction`` is off).
       params: reduced contact parameters.
+      gap_rate: (...) d delta_n/dt the damping uses; None: -v_rel . normal.  The integrator
+        passes the rate at velocities predicted to the end of the step, which makes the
+        damping second order in dt, while the spring keeps the mid-step v_rel (the
+        midpoint rule for its increment).
 
     Returns:
       f_n (...): normal force, positive = repulsive (0 out of contact);
@@ -127,7 +141,8 @@ def contact_law(
     f_elastic = jnp.where(touching, -gap, 0.0)
     f_n = f_elastic
     if damping:
-        gap_rate = -dot(v_rel, normal)
+        if gap_rate is None:
+            gap_rate = -dot(v_rel, normal)
         f_n = f_n - 2.0 * params.alpha_n * gap_rate
     if adhesion:
         f_n = f_n - params.fc

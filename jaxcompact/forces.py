@@ -36,8 +36,14 @@ class ForceResult(NamedTuple):
     elastic: jnp.ndarray  # scalar, all springs
 
 
-def contact_params(params) -> ContactParams:
-    return ContactParams(params.fc, params.alpha_n, params.kt, params.mu, params.dt)
+def contact_params(params, wall: bool = False) -> ContactParams:
+    """The law's parameters for pair contacts, or for particle-wall ones (``wall``): a
+    pair is damped at its reduced mass (``pair_damping`` scales alpha_n), a wall contact at
+    the particle's own mass, and walls have their own friction coefficient."""
+    if wall:
+        return ContactParams(params.fc, params.alpha_n, params.kt, params.mu_wall, params.dt)
+    return ContactParams(params.fc, params.alpha_n * params.pair_damping, params.kt, params.mu,
+                         params.dt)
 
 
 def _gather(columns, partner):
@@ -50,15 +56,15 @@ def _per_particle(vec):
     return jnp.stack([jnp.sum(c, axis=0) for c in vec], axis=1)
 
 
-def _apply_law(gap, normal, v_rel, history, params, physics: Physics, adhesion: bool):
+def _apply_law(gap, normal, v_rel, history, params: ContactParams, *, friction: bool,
+               adhesion: bool, damping: bool, gap_rate=None):
     """The contact law on (slot, N) contacts, summed into per-particle force and torque."""
     f_n, f_t, history, energy = contact_law(
-        gap, normal, v_rel, history, contact_params(params),
-        friction=physics.friction, adhesion=adhesion, damping=physics.damping,
-    )
+        gap, normal, v_rel, history, params, friction=friction, adhesion=adhesion,
+        damping=damping, gap_rate=gap_rate)
     force = scale(normal, -f_n)
     torque = None
-    if physics.friction:
+    if friction:
         force = add(force, f_t)
         torque = 0.5 * _per_particle(cross(normal, f_t))
     return _per_particle(force), torque, f_n, history, jnp.sum(energy)
@@ -97,17 +103,25 @@ def _pair_relative_velocity(velocities, spins, partner, normal, spinning: bool):
     return v_rel
 
 
-def pair_forces(positions, velocities, spins, idx, history, params, physics: Physics):
+def pair_forces(positions, velocities, spins, idx, history, params, physics: Physics,
+                predicted=None):
     """Forces from the particle-particle contacts listed in the Dense neighbour ``idx``.
 
     Each pair sits in both rows, so each row computes the force on its own particle: no
-    scatter, and the two evaluations are exact negatives of each other.
+    scatter, and the two evaluations are exact negatives of each other.  ``predicted``
+    (N, 3), if given, are the velocities the damping uses (see :func:`contact_law`).
     Returns forces (N, 3), torques (N, 3) or None, the new history (3, M, N), energy.
     """
     gap, normal, partner, _ = pair_geometry(positions, idx)
     v_rel = _pair_relative_velocity(velocities, spins, partner, normal, physics.friction)
-    force, torque, _, history, energy = _apply_law(gap, normal, v_rel, history, params,
-                                                   physics, physics.adhesion)
+    gap_rate = None
+    if physics.damping and predicted is not None:
+        v_cols = predicted.T
+        v_partner = _gather(v_cols, partner)
+        gap_rate = -dot(tuple(v_cols[k][None, :] - v_partner[k] for k in range(3)), normal)
+    force, torque, _, history, energy = _apply_law(
+        gap, normal, v_rel, history, contact_params(params), friction=physics.friction,
+        adhesion=physics.adhesion, damping=physics.damping, gap_rate=gap_rate)
     return force, torque, history, 0.5 * energy
 
 
@@ -128,14 +142,18 @@ def contact_normal_forces(state, idx, params, physics: Physics):
 
 
 def wall_forces(positions, velocities, spins, walls, wall_velocities, wall_history, slots,
-                params, physics: Physics):
+                params, physics: Physics, predicted=None):
     """Forces from the walls on the particles listed in ``slots`` (those within reach of a
     wall at the last rebuild, padded with N; None: every particle); each has one contact
     per axis, with the nearer wall.  ``wall_history`` (3, 3, N) is stored per particle.
+    ``predicted``, if given, is (particle velocities (N, 3), wall velocities (6,)) for the
+    damping (see :func:`contact_law`).
 
     Returns forces (N, 3), torques or None, the (6,) normal force on each wall along +e_a,
     the new wall history (3, 3, N) and the elastic energy.
     """
+    frictional = physics.wall_friction
+    damp_v = None if predicted is None else predicted[0]
     if slots is None:  # every particle (cheaper than a list when most touch a wall)
         x, v, w, history = positions, velocities, spins, wall_history
         gap, near_hi = nearest_walls(x, walls)
@@ -143,7 +161,9 @@ def wall_forces(positions, velocities, spins, walls, wall_velocities, wall_histo
         valid = slots < positions.shape[0]
         member = jnp.where(valid, slots, 0)
         x, v, w = positions[member], velocities[member], spins[member]
-        history = wall_history[:, :, member] if physics.friction else None
+        if damp_v is not None:
+            damp_v = damp_v[member]
+        history = wall_history[:, :, member] if frictional else None
         gap, near_hi = nearest_walls(x, walls)
         gap = jnp.where(valid[:, None], gap, 1.0)
     gap, near_hi = gap.T, near_hi.T  # (axis, K)
@@ -151,32 +171,47 @@ def wall_forces(positions, velocities, spins, walls, wall_velocities, wall_histo
     eye = jnp.eye(3, dtype=positions.dtype)
     # component c of the normal of the contact on axis a: eye[c, a] * sign[a]
     normal = tuple(eye[c][:, None] * sign for c in range(3))
-    v_cols = v.T
-    v_rel = tuple(jnp.broadcast_to(v_cols[c][None, :], gap.shape) for c in range(3))
-    if physics.moving_walls:
-        wall_speed = jnp.where(near_hi, wall_velocities[3:, None], wall_velocities[:3, None])
-        v_rel = tuple(v_rel[c] - eye[c][:, None] * wall_speed for c in range(3))
-    if physics.friction:
+
+    def relative(v, wall_v):
+        v_cols = v.T
+        v_rel = tuple(jnp.broadcast_to(v_cols[c][None, :], gap.shape) for c in range(3))
+        if physics.moving_walls:
+            wall_speed = jnp.where(near_hi, wall_v[3:, None], wall_v[:3, None])
+            v_rel = tuple(v_rel[c] - eye[c][:, None] * wall_speed for c in range(3))
+        return v_rel
+
+    v_rel = relative(v, wall_velocities)
+    if frictional:
         v_rel = add(v_rel, scale(cross(tuple(c[None, :] for c in w.T), normal), 0.5))
+    gap_rate = None
+    if physics.damping and damp_v is not None:
+        gap_rate = -dot(relative(damp_v, predicted[1]), normal)
     force, torque, f_n, history, energy = _apply_law(
-        gap, normal, v_rel, history, params, physics, physics.wall_adhesion)
+        gap, normal, v_rel, history, contact_params(params, wall=True), friction=frictional,
+        adhesion=physics.wall_adhesion, damping=physics.damping, gap_rate=gap_rate)
     if slots is None:
         return force, torque, forces_on_walls(f_n.T, near_hi.T), history, energy
     # Padding slots (index N) are dropped: every real particle appears once.
     force = jnp.zeros_like(positions).at[slots].add(force, mode="drop")
-    if physics.friction:
+    if frictional:
         torque = jnp.zeros_like(positions).at[slots].add(torque, mode="drop")
         wall_history = wall_history.at[:, :, slots].set(history, mode="drop")
     return force, torque, forces_on_walls(f_n.T, near_hi.T), wall_history, energy
 
 
 def total_forces(positions, velocities, spins, walls, wall_velocities, idx, history,
-                 wall_history, wall_slots, params, physics: Physics) -> ForceResult:
+                 wall_history, wall_slots, params, physics: Physics,
+                 predicted=None) -> ForceResult:
+    """All forces; ``predicted`` = (particle, wall) velocities for the damping, or None."""
     f_pair, t_pair, history, e_pair = pair_forces(
-        positions, velocities, spins, idx, history, params, physics)
+        positions, velocities, spins, idx, history, params, physics,
+        None if predicted is None else predicted[0])
     f_wall, t_wall, on_walls, wall_history, e_wall = wall_forces(
         positions, velocities, spins, walls, wall_velocities, wall_history, wall_slots,
-        params, physics)
-    torques = t_pair + t_wall if physics.friction else jnp.zeros_like(positions)
+        params, physics, predicted)
+    torques = jnp.zeros_like(positions)
+    for part in (t_pair, t_wall):
+        if part is not None:
+            torques = torques + part
     return ForceResult(f_pair + f_wall, torques, on_walls, history, wall_history,
                        e_pair + e_wall)

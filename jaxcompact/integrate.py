@@ -29,7 +29,7 @@ INERTIA = 0.1
 
 
 def rotational_energy(state: State, physics: Physics):
-    if not physics.friction:
+    if not physics.rotation:
         return jnp.zeros((), state.velocities.dtype)
     return 0.5 * INERTIA * jnp.sum(state.spins**2)
 
@@ -42,11 +42,15 @@ def kinetic_energy(state: State, params: Params, physics: Physics):
     return energy
 
 
-def compute_forces(state: State, idx, params: Params, physics: Physics) -> State:
-    """Forces at the current positions and velocities, stored into the state."""
+def compute_forces(state: State, idx, params: Params, physics: Physics,
+                   predicted=None) -> State:
+    """Forces at the current positions and velocities, stored into the state.
+
+    ``predicted`` = (particle, wall) velocities at which the damping is evaluated (the
+    step passes its prediction of the end-of-step velocities); None: the state's own."""
     result = total_forces(state.positions, state.velocities, state.spins, state.walls,
                           state.wall_velocities, idx, state.history, state.wall_history,
-                          state.wall_slots, params, physics)
+                          state.wall_slots, params, physics, predicted)
     wall_forces = result.wall_contact_forces
     if physics.moving_walls:
         wall_forces = wall_forces + pressure_forces(state.walls, params.pressure)
@@ -56,22 +60,36 @@ def compute_forces(state: State, idx, params: Params, physics: Physics) -> State
 
 
 def step(state: State, idx, params: Params, physics: Physics) -> State:
-    """One velocity-Verlet step (unit particle mass)."""
+    """One velocity-Verlet step (unit particle mass).
+
+    The damping is evaluated at the end-of-step velocities predicted with the old forces,
+    v(t) + dt F(t): its error per step is then O(dt^3), so it is second order like the
+    rest of the scheme; the half-step velocities of LAMMPS's nve/sphere make it first order
+    (5 % off a wall impact's exit speed at dt_factor 0.05); ``damping_velocity =
+    "half_step"`` keeps that scheme for step-by-step comparisons with LAMMPS.  The
+    tangential increment keeps the half-step velocity, which is the midpoint rule for the
+    spring's elongation."""
     half = 0.5 * params.dt
     velocities = state.velocities + half * state.forces
     spins = state.spins
-    if physics.friction:
+    if physics.rotation:
         spins = spins + (half / INERTIA) * state.torques
     walls, wall_velocities = state.walls, state.wall_velocities
     if physics.moving_walls:
         wall_velocities = wall_velocities + (half / params.wall_mass) * state.wall_forces
         walls = walls + params.dt * wall_velocities
+    predicted = None
+    if physics.damping and physics.predicted_damping:
+        wall_predicted = wall_velocities
+        if physics.moving_walls:
+            wall_predicted = wall_velocities + (half / params.wall_mass) * state.wall_forces
+        predicted = (velocities + half * state.forces, wall_predicted)
     positions = state.positions + params.dt * velocities
     state = state._replace(positions=positions, velocities=velocities, spins=spins,
                            walls=walls, wall_velocities=wall_velocities)
-    state = compute_forces(state, idx, params, physics)
+    state = compute_forces(state, idx, params, physics, predicted)
     velocities = state.velocities + half * state.forces
-    if physics.friction:
+    if physics.rotation:
         spins = state.spins + (half / INERTIA) * state.torques
     if physics.moving_walls:
         wall_velocities = state.wall_velocities + (half / params.wall_mass) * state.wall_forces

@@ -484,3 +484,71 @@ def coordination(fn: ArrayLike, n_particles: int) -> dict[str, float]:
         "n_plus": n_plus,
         "n_minus": n_minus,
     }
+
+
+# ---------------------------------------------------------------------------------------
+# The interior (bulk) of the box
+# ---------------------------------------------------------------------------------------
+
+#: Distance from every wall, in d, beyond which a particle counts as interior.  In the
+#: e(r/L) profiles of the first reduced campaign (178 converged rigid runs, N = 500) the
+#: void ratio of the probe cube is flat within about 5 % from 1.5 d to 0.2 d from the walls
+#: and jumps only in the last layer (the gap between the wall and the spheres that touch
+#: it); one diameter leaves that first layer (centres at 0.5 d) out and keeps most of a
+#: small box.
+BULK_WIDTH = 1.0
+
+
+def interior_mask(positions: ArrayLike, box_lo: ArrayLike, box_hi: ArrayLike,
+                  width: float = BULK_WIDTH) -> np.ndarray:
+    """(n,) True for the particles whose centres lie at least ``width`` from every wall."""
+    x = np.asarray(positions, dtype=float)
+    lo = np.asarray(box_lo, dtype=float)
+    hi = np.asarray(box_hi, dtype=float)
+    return np.all((x - lo >= width) & (hi - x >= width), axis=1)
+
+
+def bulk_measures(positions: ArrayLike, box_lo: ArrayLike, box_hi: ArrayLike,
+                  i: ArrayLike, j: ArrayLike, fn: ArrayLike, fc: float,
+                  width: float = BULK_WIDTH, *, radius: float = 0.5) -> dict[str, float]:
+    """e, phi, Z, Z+, Z-, beta+ and beta- of the interior of the box.
+
+    The void ratio is that of the box inset by ``width`` on every side, with the particle
+    volume inside it counted exactly (:func:`sphere_box_volume`).  Z and Z+- are the mean
+    contact counts of the interior particles (contacts with any partner); beta+- are fitted
+    on the contacts with at least one interior particle.  ``i, j, fn``: the pair contacts,
+    each once.  Quantities with nothing to measure are NaN; ``bulk_n_particles`` says how
+    many particles are interior.
+    """
+    x = np.asarray(positions, dtype=float)
+    lo = np.asarray(box_lo, dtype=float) + width
+    hi = np.asarray(box_hi, dtype=float) - width
+    inside = interior_mask(x, box_lo, box_hi, width)
+    n_inside = int(np.count_nonzero(inside))
+    out = {"bulk_width": float(width), "bulk_n_particles": n_inside}
+    nan = float("nan")
+    if np.all(hi > lo):
+        solid = float(np.sum(sphere_box_volume(x, lo, hi, radius)))
+        volume = float(np.prod(hi - lo))
+        out["bulk_void_ratio"] = volume / solid - 1.0 if solid > 0 else nan
+        out["bulk_packing_fraction"] = solid / volume
+    else:
+        out["bulk_void_ratio"] = out["bulk_packing_fraction"] = nan
+    i = np.asarray(i, dtype=np.int64)
+    j = np.asarray(j, dtype=np.int64)
+    forces = np.asarray(fn, dtype=float)
+    ends_i, ends_j = inside[i], inside[j]
+    if n_inside:
+        # Each contact counts once for each of its interior ends.
+        per_end = np.concatenate([forces[ends_i], forces[ends_j]])
+        z_minus = float(np.count_nonzero(per_end < 0)) / n_inside
+        z_plus = float(per_end.size) / n_inside - z_minus
+        out.update(bulk_Z=z_plus + z_minus, bulk_Z_plus=z_plus, bulk_Z_minus=z_minus)
+    else:
+        out.update(bulk_Z=nan, bulk_Z_plus=nan, bulk_Z_minus=nan)
+    touching = forces[ends_i | ends_j]
+    if fc > 0 and touching.size:
+        out["bulk_beta_plus"], out["bulk_beta_minus"] = force_tail_exponents(touching / fc)
+    else:
+        out["bulk_beta_plus"] = out["bulk_beta_minus"] = nan
+    return out

@@ -18,6 +18,8 @@ from typing import Any
 REFERENCE_KINETIC_PRESSURE_MPA = 0.01 / 57.0
 #: sigma_c / sigma_e above which the equilibrium overlap f_c/k_n exceeds 5 % of d.
 RIGID_LIMIT = 0.05
+#: Particle count of the reference study, whose walls weigh 96 m (SPEC section 1).
+REFERENCE_N = 17657
 
 
 class SceneError(ValueError):
@@ -53,14 +55,27 @@ KEYS: dict[str, tuple[type | tuple[type, ...], Any, str]] = {
     "restitution": ((int, float), None,
                     "nominal restitution eps_n in (0, 1]; default sqrt(0.2)"),
     "kt_over_kn": ((int, float), 1.5, "tangential / normal stiffness k_t/k_n (> 0)"),
-    "wall_mass_ratio": ((int, float), 96.0, "wall mass / particle mass m_w/m (> 0)"),
+    "wall_mass_ratio": ((int, float), 96.0, "wall mass / particle mass m_w/m (> 0); with "
+                        "wall_mass_rule = \"areal\" the ratio at the reference N = 17657"),
+    "wall_mass_rule": (str, "ratio", '"ratio" (every wall weighs wall_mass_ratio m) or '
+                       '"areal" (the reference\'s wall mass per unit face area: '
+                       "wall_mass_ratio m (N/17657)^(2/3))"),
     "initial_void_ratio": ((int, float), 1.72, "initial void ratio e_i in [1.2, 20]"),
     "kinetic_pressure_mpa": (
         (int, float),
         REFERENCE_KINETIC_PRESSURE_MPA,
-        "initial kinetic pressure p_k = rho phi_i v_k^2 [MPa] (>= 0)",
+        "initial kinetic pressure p_k = rho phi_i v_k^2 [MPa] (>= 0); default p_0/57",
     ),
+    "initial_speed_m_s": ((int, float), None,
+                          "initial speed v_k [m/s] (>= 0), instead of kinetic_pressure_mpa"),
     "wall_adhesion": (bool, True, "whether particle-wall contacts carry the adhesion f_c"),
+    "wall_friction": ((int, float), None,
+                      "Coulomb friction of particle-wall contacts (>= 0); default: friction"),
+    "pair_damping_mass": (str, "reduced", '"reduced" (pair damping with m_i m_j/(m_i + m_j), '
+                          'as the reference\'s code) or "particle" (with the particle mass m)'),
+    "damping_velocity": (str, "predicted", '"predicted" (damping at the end-of-step velocity '
+                         'predicted from the last forces: second order) or "half_step" (at the '
+                         "half-step velocity, as LAMMPS nve/sphere: first order)"),
     "diameter_m": ((int, float), 1.0e-4, "particle diameter d [m] (> 0)"),
     "density_kg_m3": ((int, float), 2500.0, "particle density rho [kg/m^3] (> 0)"),
     "walls": (str, "pressure", '"pressure" (walls pushed by p S) or "fixed" (walls never move)'),
@@ -81,6 +96,15 @@ KEYS: dict[str, tuple[type | tuple[type, ...], Any, str]] = {
     "skin": ((int, float), 0.2, "neighbour-list skin in diameters, (0, 2]"),
     "series_every": (int, 1000, "steps between time-series samples (>= 1)"),
 }
+
+
+#: Keys that are another way of giving a stored key, converted on validation.
+_ALTERNATIVES = ("restitution", "initial_speed_m_s")
+
+
+def kinetic_pressure(speed_m_s: float, density_kg_m3: float, void_ratio: float) -> float:
+    """Kinetic pressure p_k = rho phi_i v_k^2 [MPa] of particles all moving at v_k (SPEC 1)."""
+    return density_kg_m3 * speed_m_s**2 / (1.0 + void_ratio) * 1e-6
 
 
 def _check_type(key: str, value: Any) -> Any:
@@ -116,9 +140,13 @@ class Scene:
     alpha_n: float
     kt_over_kn: float
     wall_mass_ratio: float
+    wall_mass_rule: str
     initial_void_ratio: float
     kinetic_pressure_mpa: float
     wall_adhesion: bool
+    wall_friction: float
+    pair_damping_mass: str
+    damping_velocity: str
     diameter_m: float
     density_kg_m3: float
     walls: str
@@ -149,10 +177,19 @@ class Scene:
             _require("restitution", 0.0 < eps <= 1.0, "in (0, 1]", eps)
             checked["alpha_n"] = alpha_from_restitution(eps)
         checked.setdefault("alpha_n", alpha_from_restitution(math.sqrt(0.2)))
-        merged = {k: d for k, (_, d, _) in KEYS.items() if k != "restitution"}
+        if "initial_speed_m_s" in checked and "kinetic_pressure_mpa" in checked:
+            raise SceneError("initial_speed_m_s",
+                             "give initial_speed_m_s or kinetic_pressure_mpa, not both")
+        merged = {k: d for k, (_, d, _) in KEYS.items() if k not in _ALTERNATIVES}
         merged.update(checked)
-        merged.pop("restitution", None)
         c = merged
+        if "initial_speed_m_s" in c:
+            speed = c.pop("initial_speed_m_s")
+            _require("initial_speed_m_s", speed >= 0, ">= 0", speed)
+            c["kinetic_pressure_mpa"] = kinetic_pressure(speed, c["density_kg_m3"],
+                                                         c["initial_void_ratio"])
+        if c["wall_friction"] is None:
+            c["wall_friction"] = c["friction"]
         _require("n_particles", c["n_particles"] >= 2, ">= 2", c["n_particles"])
         _require("sigma_c_mpa", c["sigma_c_mpa"] >= 0, ">= 0", c["sigma_c_mpa"])
         _require("pressure_mpa", c["pressure_mpa"] > 0, "> 0", c["pressure_mpa"])
@@ -161,6 +198,13 @@ class Scene:
         _require("alpha_n", 0.0 <= c["alpha_n"] < 1.0, "in [0, 1)", c["alpha_n"])
         _require("kt_over_kn", c["kt_over_kn"] > 0, "> 0", c["kt_over_kn"])
         _require("wall_mass_ratio", c["wall_mass_ratio"] > 0, "> 0", c["wall_mass_ratio"])
+        _require("wall_mass_rule", c["wall_mass_rule"] in ("ratio", "areal"),
+                 '"ratio" or "areal"', c["wall_mass_rule"])
+        _require("wall_friction", c["wall_friction"] >= 0, ">= 0", c["wall_friction"])
+        _require("pair_damping_mass", c["pair_damping_mass"] in ("reduced", "particle"),
+                 '"reduced" or "particle"', c["pair_damping_mass"])
+        _require("damping_velocity", c["damping_velocity"] in ("predicted", "half_step"),
+                 '"predicted" or "half_step"', c["damping_velocity"])
         _require(
             "initial_void_ratio",
             1.2 <= c["initial_void_ratio"] <= 20.0,
@@ -213,6 +257,22 @@ class Scene:
     @property
     def p_crit_mpa(self) -> float:
         return self.sigma_c_mpa**2 / self.sigma_e_mpa
+
+    @property
+    def wall_mass(self) -> float:
+        """Mass of each wall in particle masses, after ``wall_mass_rule``.
+
+        "areal" keeps the reference's wall mass per unit face area: its faces are the
+        reference box's scaled by (N/N_ref)^(2/3) at the same e_i and aspect."""
+        if self.wall_mass_rule == "areal":
+            return self.wall_mass_ratio * (self.n_particles / REFERENCE_N) ** (2.0 / 3.0)
+        return self.wall_mass_ratio
+
+    @property
+    def initial_speed_m_s(self) -> float:
+        """v_k of the kinetic pressure (the other reading of the initial agitation)."""
+        return math.sqrt(self.kinetic_pressure_mpa * 1e6 * (1.0 + self.initial_void_ratio)
+                         / self.density_kg_m3)
 
     @property
     def overlap_ratio(self) -> float:
@@ -268,7 +328,10 @@ class Scene:
             "alpha_n": self.alpha_n,
             "kt": self.kt_over_kn,
             "mu": self.friction,
-            "wall_mass": self.wall_mass_ratio,
+            "mu_wall": self.wall_friction,
+            # Pair damping 2 alpha_n sqrt(k_n m_eff): m_eff = m/2 for two equal spheres.
+            "pair_damping": math.sqrt(0.5) if self.pair_damping_mass == "reduced" else 1.0,
+            "wall_mass": self.wall_mass,
             "dt": self.dt_factor * contact_time(),
             "speed": math.sqrt(p_k / (rho_reduced * phi_i)),
         }

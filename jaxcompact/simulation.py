@@ -184,14 +184,16 @@ class Compaction:
             self.neighbors = self._allocate(positions, at_least=min_capacity)
         zeros = jnp.zeros_like(positions)
         friction = self.physics.friction
+        rotation = self.physics.rotation
         walls = jnp.asarray(np.concatenate([np.zeros(3), self.box0]), dt)
         state = State(
             positions=positions,
             velocities=jnp.asarray(config["velocities"], dt),
-            spins=jnp.asarray(config["spins"], dt) if friction else zeros,
+            spins=jnp.asarray(config["spins"], dt) if rotation else zeros,
             forces=zeros, torques=zeros,
             history=empty_history(self.neighbors.idx, dt) if friction else None,
-            wall_history=jnp.zeros((3, 3, positions.shape[0]), dt) if friction else None,
+            wall_history=(jnp.zeros((3, 3, positions.shape[0]), dt)
+                          if self.physics.wall_friction else None),
             walls=walls, wall_velocities=jnp.zeros(6, dt), wall_forces=jnp.zeros(6, dt),
             reference_positions=positions, wall_slots=self._wall_slots(positions, walls),
             reference_walls=walls, step=jnp.asarray(0, jnp.int64),
@@ -419,6 +421,9 @@ class Compaction:
             "neighbor_capacity": int(self.neighbors.idx.shape[1]),
             "final_skin": self.skin,
         }
+        scalars.update(measure.bulk_measures(
+            np.asarray(state.positions, np.float64), walls[:3], walls[3:], contacts["i"],
+            contacts["j"], contacts["f_n"], fc))
         series = {
             "step": np.array([s["step"] for s in samples], np.int64),
             "time": np.array([s["sim_time"] for s in samples]),

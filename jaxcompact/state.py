@@ -15,7 +15,7 @@ class State(NamedTuple):
       (history[:, s, i] is the spring of pair (i, neighbours.idx[i, s])), or None without
       friction.  Component-first and particle-last, like every array in the force code.
     wall_history: (3, 3, N) springs of the contact with the nearer wall of each axis, or
-      None without friction.
+      None without wall friction.
     walls, wall_velocities, wall_forces: (6,) (see :mod:`jaxcompact.walls`).
     reference_positions: (N, 3) positions at the last neighbour-list build.
     wall_slots: (K,) particles within skin of a wall at the last build, padded with N, or
@@ -56,6 +56,8 @@ class Params(NamedTuple):
     dt: jnp.ndarray
     stop_ratio: jnp.ndarray
     rotation_in_stop: jnp.ndarray  # 1: the stop test counts spin energy (SPEC), 0: it does not
+    mu_wall: jnp.ndarray  # friction of particle-wall contacts
+    pair_damping: jnp.ndarray  # sqrt(m_eff/m) of a pair's damping: sqrt(1/2), or 1 (SPEC 2)
 
     @classmethod
     def from_scene(cls, scene, dtype) -> Params:

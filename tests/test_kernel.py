@@ -9,7 +9,7 @@ from jaxcompact.forces import pair_forces, wall_forces
 from jaxcompact.state import Params
 
 PARAMS = Params(*(jnp.asarray(v, jnp.float64)
-                  for v in (0.01, 1e-5, 0.25, 1.5, 0.4, 96.0, 0.05, 0.0, 1.0)))
+                  for v in (0.01, 1e-5, 0.25, 1.5, 0.4, 96.0, 0.05, 0.0, 1.0, 0.4, 1.0)))
 
 
 def all_pairs(n):
@@ -88,7 +88,7 @@ def test_newtons_third_law_holds_exactly_for_swapped_pairs():
 def test_switched_off_terms_are_absent_not_zeroed():
     x, v, w, hist = cluster()
     idx = all_pairs(len(x))
-    physics = Physics(friction=False, adhesion=False, damping=False)
+    physics = Physics(friction=False, adhesion=False, damping=False, wall_friction=False)
     f, t, h, _ = pair_forces(x, v, w, idx, None, PARAMS, physics)
     assert t is None and h is None
     # frictionless, cohesionless, undamped: pure Hooke repulsion along the normals
@@ -106,7 +106,8 @@ def test_each_wall_pushes_its_particle_inward_and_is_pushed_outward():
     x = jnp.array([[0.5 - depth, 2, 2], [2, 0.5 - depth, 2], [2, 2, 0.5 - depth],
                    [3.5 + depth, 2, 2], [2, 3.5 + depth, 2], [2, 2, 3.5 + depth]])
     zeros = jnp.zeros_like(x)
-    physics = Physics(friction=False, adhesion=False, wall_adhesion=False, damping=False)
+    physics = Physics(friction=False, adhesion=False, wall_adhesion=False, damping=False,
+                      wall_friction=False)
     slots = jnp.array([5, 0, 1, 2, 3, 4, 6, 6], jnp.int32)  # any order, padded with N
     f, _, on_walls, _, energy = wall_forces(x, zeros, zeros, walls, jnp.zeros(6), None, slots,
                                             PARAMS, physics)

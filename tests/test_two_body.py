@@ -72,7 +72,7 @@ def test_total_torque_of_a_pair_is_the_overlap_defect():
     spring = 0.01 * jnp.cross(n, jnp.array([0.0, 0.0, 1.0]))
     hist = jnp.stack([spring, -spring], axis=1)[:, None, :]  # (component, slot, particle)
     params = Params(*(jnp.asarray(val) for val in (0.01, 0.0, 0.25, 1.5, 0.4, 96.0, 0.05, 0.0,
-                                                   1.0)))
+                                                   1.0, 0.4, 1.0)))
     force, torque, new_hist, _ = pair_forces(x, v, w, idx, hist, params, Physics())
     total = jnp.sum(jnp.cross(x, force), axis=0) + jnp.sum(torque, axis=0)
     f_t = -1.5 * new_hist[:, 0, 0]
@@ -81,18 +81,16 @@ def test_total_torque_of_a_pair_is_the_overlap_defect():
 
 
 def test_head_on_collision_is_symmetric_and_spin_free():
-    # dt_factor 0.005: the half-step-velocity damping is first order in dt (-6 % restitution
-    # at the default 0.05, see the README).
+    # dt_factor 0.005: the damping force switches on and off with the contact, a
+    # first-order error in dt (see tests/test_protocol_options.py).
     sim, _, _, touched = collide(0.0, 0.05, steps=6000, friction=0.4, dt_factor=0.005)
     assert touched
     v = np.asarray(sim.state.velocities)
     assert np.allclose(v[0], -v[1], atol=1e-15)
     assert np.allclose(np.asarray(sim.state.spins), 0.0, atol=1e-15)
-    # Cohesionless binary restitution: damping uses the particle mass m, reduced mass m/2,
-    # so the pair's damping ratio is sqrt(2) alpha_n (SPEC 2).
-    alpha_pair = math.sqrt(2.0) * float(sim.params.alpha_n)
-    expected = math.exp(-math.pi * alpha_pair / math.sqrt(1 - alpha_pair**2))
-    assert abs(v[1, 0]) / 0.05 == pytest.approx(expected, rel=1e-2)
+    # Cohesionless binary restitution: the pair is damped at its reduced mass m/2, so it
+    # rebounds with the nominal eps_n (SPEC 2).
+    assert abs(v[1, 0]) / 0.05 == pytest.approx(math.sqrt(0.2), rel=1e-2)
 
 
 PARAMS = ContactParams(fc=jnp.asarray(0.0), alpha_n=jnp.asarray(0.0), kt=jnp.asarray(1.5),

@@ -15,16 +15,17 @@ FC = 0.01
 GAP0 = 1e-3
 
 
-# Damping and the tangential increment use the half-step velocities (as LAMMPS does), which
-# makes a damped contact first order in dt: tolerances are set at dt_factor = 0.005, and a
-# separate test checks that the error does shrink with dt.
+# The damping switches on and off with the contact, which keeps an impact first order in dt
+# (the damping inside a contact is second order: tests/test_protocol_options.py):
+# tolerances are set at dt_factor = 0.005, and a separate test checks that the error does
+# shrink with dt.
 DT_FACTOR = 0.005
 DT = DT_FACTOR * math.pi / math.sqrt(2)
 
 
-def impact(v0, fc, alpha, steps, dt_factor=DT_FACTOR):
+def impact(v0, fc, alpha, steps, dt_factor=DT_FACTOR, gap0=GAP0):
     """Gap of particle 0 to the x_lo wall after each step; particle 1 idles far away."""
-    positions = [[0.5 + GAP0, 5.0, 5.0], [7.0, 5.0, 5.0]]
+    positions = [[0.5 + gap0, 5.0, 5.0], [7.0, 5.0, 5.0]]
     velocities = [[-v0, 0.0, 0.0], [0.0, 0.0, 0.0]]
     keys = dict(friction=0.0, alpha_n=alpha, dt_factor=dt_factor, **reduced_fc(fc))
     sim = make_compaction(positions, velocities, [10.0, 10.0, 10.0], **keys)
@@ -76,15 +77,18 @@ def test_exit_speed_of_a_rebound_matches_the_closed_form():
     assert speeds[-1] == pytest.approx(outcome["exit_speed"], rel=5e-3)
 
 
+@pytest.mark.parametrize("dt_factor", [DT_FACTOR, 0.05, 0.1])
 @pytest.mark.parametrize("factor, stuck", [(0.9, True), (1.1, False)])
-def test_critical_velocity_separates_sticking_from_rebound(factor, stuck):
+def test_critical_velocity_separates_sticking_from_rebound(factor, stuck, dt_factor):
+    """Also at the default (0.05) and campaign (0.1) time steps."""
     v_crit = analytic.critical_velocity(FC, ALPHA)
     # The reference study's estimate 2 alpha f_c would call every case here a rebound.
     assert v_crit > 5 * 2 * ALPHA * FC
     v0 = factor * v_crit
     assert analytic.wall_impact(v0, FC, ALPHA)["stuck"] is stuck
-    steps = int(8 * math.pi / DT)  # several oscillation periods
-    _, gaps, _, _ = impact(v0, FC, ALPHA, steps)
+    dt = dt_factor * math.pi / math.sqrt(2)
+    steps = int(8 * math.pi / dt)  # several oscillation periods
+    _, gaps, _, _ = impact(v0, FC, ALPHA, steps, dt_factor)
     if stuck:
         assert gaps.max() < 0 or np.all(gaps[np.argmin(gaps):] < 0)
         assert gaps[-1] == pytest.approx(-FC, abs=0.3 * FC)  # settling on delta_c
@@ -97,10 +101,16 @@ def test_restitution_without_adhesion_equals_nominal():
     outcome = analytic.wall_impact(v0, 0.0, ALPHA)
     assert outcome["exit_speed"] / v0 == pytest.approx(restitution_from_alpha(ALPHA), rel=1e-12)
     assert restitution_from_alpha(ALPHA) == pytest.approx(math.sqrt(0.2), rel=1e-12)
-    steps = int((GAP0 / v0 + outcome["exit_time"]) / DT) + 100
-    _, gaps, speeds, _ = impact(v0, 0.0, ALPHA, steps)
-    assert gaps[-1] > 0
-    assert speeds[-1] / v0 == pytest.approx(math.sqrt(0.2), rel=5e-3)
+    # Where inside a step the contact begins moves a single run's restitution by about one
+    # step's damping impulse (2 alpha_n dt, 0.55 % here): average over that phase.
+    ratios = []
+    for phase in np.arange(8) / 8:
+        gap0 = GAP0 + phase * v0 * DT
+        steps = int((gap0 / v0 + outcome["exit_time"]) / DT) + 100
+        _, gaps, speeds, _ = impact(v0, 0.0, ALPHA, steps, gap0=gap0)
+        assert gaps[-1] > 0
+        ratios.append(speeds[-1] / v0)
+    assert np.mean(ratios) == pytest.approx(math.sqrt(0.2), rel=5e-3)
 
 
 def test_prefactor_is_exact_for_the_equation():
