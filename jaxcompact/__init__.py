@@ -4,7 +4,7 @@ cohesive granular materials (sticky frictional spheres squeezed by six pressure-
 Importing the package is cheap; JAX and jax-md load only where a simulation runs.
 """
 
-from .scene import Scene, SceneError, load_scene
+from .scene import InputError, Scene, SceneError, load_scene
 
 __version__ = "0.1.0"
-__all__ = ["Scene", "SceneError", "load_scene", "__version__"]
+__all__ = ["InputError", "Scene", "SceneError", "load_scene", "__version__"]

@@ -11,7 +11,7 @@ import math
 import sys
 from pathlib import Path
 
-from .scene import KEYS, SceneError, load_scene, parse_value
+from .scene import KEYS, InputError, SceneError, load_scene, parse_value
 
 SCENE_HELP = "\n".join(f"  {key:<22s} {desc} (default {default!r})"
                        for key, (_, default, desc) in KEYS.items())
@@ -21,9 +21,20 @@ def _overrides(pairs: list[str]) -> dict:
     out = {}
     for pair in pairs:
         if "=" not in pair:
-            raise SceneError(pair, "--set takes key=value")
+            raise InputError("--set", f"takes key=value, got {pair!r}")
         key, value = pair.split("=", 1)
         out[key.strip()] = parse_value(value.strip())
+    return out
+
+
+def _out_file(name: str, example: str = "run.h5") -> Path:
+    """Checked before any work, so a bad --out costs nothing and writes nothing."""
+    out = Path(name)
+    if out.is_dir():
+        raise InputError("--out", f"{out} is a directory; give a file name such as "
+                                  f"{out / example}")
+    if not out.parent.is_dir():
+        raise InputError("--out", f"directory {out.parent} does not exist")
     return out
 
 
@@ -31,9 +42,7 @@ def cmd_run(args) -> int:
     from .store import run_id
 
     scene = load_scene(args.scene, _overrides(args.set))
-    out = Path(args.out)
-    if not out.parent.exists():
-        raise SceneError("--out", f"directory {out.parent} does not exist")
+    out = _out_file(args.out)
     for warning in scene.warnings():
         print(f"warning: {warning}", file=sys.stderr)
     print(f"jaxcompact run {run_id(scene)}: N = {scene.n_particles}, sigma_c = "
@@ -62,15 +71,13 @@ def cmd_sweep(args) -> int:
     from .sweep import describe, load_sweep
 
     campaign = load_sweep(args.sweep, _overrides(args.set))
-    out = Path(args.out)
-    if not out.parent.exists():
-        raise SceneError("--out", f"directory {out.parent} does not exist")
+    out = _out_file(args.out)
     if args.batch < 1:
-        raise SceneError("--batch", f"must be >= 1, got {args.batch}")
+        raise InputError("--batch", f"must be >= 1, got {args.batch}")
     if args.time_limit is not None and args.time_limit <= 0:
-        raise SceneError("--time-limit", f"must be > 0 hours, got {args.time_limit}")
+        raise InputError("--time-limit", f"must be > 0 hours, got {args.time_limit}")
     if args.scheduler and args.executor != "dask":
-        raise SceneError("--scheduler", "only applies to --executor dask")
+        raise InputError("--scheduler", "only applies to --executor dask")
     warned = {w for scene in campaign.scenes for w in scene.warnings()}
     for warning in sorted(warned):
         print(f"warning: {warning}", file=sys.stderr)
@@ -88,16 +95,26 @@ def cmd_sweep(args) -> int:
     except StoreLocked as err:
         print(f"jaxcompact: error: {err}", file=sys.stderr)
         return 2
-    from .store import run_statuses
+    from .store import run_attributes
 
-    statuses = run_statuses(out)
-    wanted = set(_ids(campaign))
-    done = sum(statuses.get(r) == "done" for r in wanted)
-    failed = sum(statuses.get(r) == "failed" for r in wanted)
-    pending = len(wanted) - done - failed
-    print(f"{out}: {done} done, {failed} failed, {pending} pending of {len(wanted)} runs "
-          f"({summary['stored']} run now, {summary['traces']} compilation(s) of the batched "
-          "step)")
+    stored = run_attributes(out)
+    wanted = {run_id: scene for run_id, scene in zip(_ids(campaign), campaign.scenes,
+                                                      strict=True)}
+    done = [r for r in wanted if stored.get(r, {}).get("status") == "done"]
+    failed = sum(stored.get(r, {}).get("status") == "failed" for r in wanted)
+    pending = len(wanted) - len(done) - failed
+    # stop_ratio = 0 asks for exactly max_steps: such runs are never meant to converge.
+    judged = [r for r in done if wanted[r].stop_ratio > 0]
+    converged = sum(bool(stored[r]["converged"]) for r in judged)
+    print(f"{out}: {len(done)} done ({converged} of {len(judged)} converged), {failed} failed, "
+          f"{pending} pending of {len(wanted)} runs ({summary['stored']} run now, "
+          f"{summary['traces']} compilation(s) of the batched step)")
+    if judged and converged < len(judged) / 2:
+        lead = ("none" if converged == 0 else f"only {converged}") + f" of {len(judged)}"
+        print(f"warning: {lead} done runs converged: the others hit max_steps before their "
+              "stop rule. 'fit' and 'figures' leave them out of the fits unless given "
+              "--include-unconverged; to let them finish, raise max_steps (--set "
+              "max_steps=...) and write to a new --out", file=sys.stderr)
     return 0 if pending == 0 and failed == 0 else 1
 
 
@@ -113,15 +130,15 @@ def cmd_sensitivity(args) -> int:
     scene = load_scene(args.scene, _overrides(args.set))
     steps = args.steps
     if steps < 1:
-        raise SceneError("--steps", f"must be >= 1, got {steps}")
+        raise InputError("--steps", f"must be >= 1, got {steps}")
     if args.json and not Path(args.json).parent.exists():
-        raise SceneError("--json", f"directory {Path(args.json).parent} does not exist")
+        raise InputError("--json", f"directory {Path(args.json).parent} does not exist")
     from .sensitivity import PARAMETERS, VALIDITY_STEPS, sensitivity
 
     wrt = args.wrt or ["sigma_e"]
     for name in wrt:
         if name not in PARAMETERS:
-            raise SceneError("--wrt", f"must be one of {', '.join(PARAMETERS)}, got {name!r}")
+            raise InputError("--wrt", f"must be one of {', '.join(PARAMETERS)}, got {name!r}")
     if steps > VALIDITY_STEPS:
         print(f"warning: beyond about {VALIDITY_STEPS} steps pathwise derivatives of a "
               "compaction are dominated by contact switching and chaos (docs/sensitivity.md)",
@@ -242,7 +259,7 @@ def cmd_figures(args) -> int:
     formats = tuple(f.strip() for f in args.formats.split(",") if f.strip())
     for fmt in formats:
         if fmt not in ("png", "pdf", "svg"):
-            raise SceneError("--formats", f"png, pdf or svg, got {fmt!r}")
+            raise InputError("--formats", f"png, pdf or svg, got {fmt!r}")
     runs, analysis = _analyse(args)
     files, notices = make_figures(runs, analysis, args.out, formats)
     for notice in notices:
@@ -394,7 +411,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.func(args)
-    except SceneError as err:
+    except (SceneError, InputError) as err:
         print(f"jaxcompact: error: {err}", file=sys.stderr)
         return 2
     except (FileNotFoundError, ValueError, OSError) as err:

@@ -9,6 +9,7 @@ conversion between the two worlds is :meth:`Scene.reduced`.
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
 import tomllib
 from pathlib import Path
@@ -26,6 +27,33 @@ class SceneError(ValueError):
     def __init__(self, key: str, message: str):
         super().__init__(f"scene key '{key}': {message}")
         self.key = key
+        self.message = message
+
+
+class InputError(ValueError):
+    """Bad input that is not a scene key: a file, a command-line option, a sweep-file table.
+    ``source`` names it as the user wrote it ("--out", "scene file s.toml")."""
+
+    def __init__(self, source: str, message: str):
+        super().__init__(f"{source}: {message}")
+        self.source = source
+        self.message = message
+
+
+def suggest(name: str, known) -> str:
+    """' (did you mean 'x'?)' for the nearest of ``known``, or '' when none is near."""
+    near = difflib.get_close_matches(name, list(known), n=1, cutoff=0.6)
+    if not near:
+        # A missing unit suffix is the common slip (sigma_c for sigma_c_mpa), and too short
+        # a name for difflib's ratio to reach the cutoff.
+        near = [k for k in known if k.startswith(name) and len(name) >= 3][:1]
+    return f" (did you mean '{near[0]}'?)" if near else ""
+
+
+def unknown_key(key: str, where: str = "") -> SceneError:
+    """The error for a key that is not a scene key, naming the nearest one if any."""
+    hint = suggest(key, KEYS) or " ('jaxcompact run --help' lists the scene keys)"
+    return SceneError(key, f"unknown key{where}{hint}")
 
 
 def alpha_from_restitution(restitution: float) -> float:
@@ -140,7 +168,7 @@ class Scene:
         """Validate ``values`` (scene keys, physical units) and fill in defaults."""
         unknown = sorted(set(values) - set(KEYS))
         if unknown:
-            raise SceneError(unknown[0], f"unknown key; known keys are {', '.join(KEYS)}")
+            raise unknown_key(unknown[0])
         checked = {k: _check_type(k, v) for k, v in values.items()}
         if "alpha_n" in checked and "restitution" in checked:
             raise SceneError("alpha_n", "give alpha_n or restitution, not both")
@@ -299,12 +327,18 @@ def load_scene(path: str | Path | None, overrides: dict[str, Any] | None = None)
             with open(path, "rb") as fh:
                 data = tomllib.load(fh)
         except FileNotFoundError:
-            raise SceneError("path", f"scene file {path} does not exist") from None
+            raise InputError(f"scene file {path}", "does not exist") from None
+        except IsADirectoryError:
+            raise InputError(f"scene file {path}", "is a directory, not a TOML file") from None
         except tomllib.TOMLDecodeError as err:
-            raise SceneError("path", f"{path} is not valid TOML: {err}") from None
+            raise InputError(f"scene file {path}", f"not valid TOML: {err}") from None
         values = dict(data.get("scene", data))
         if "scene" in data and len(data) > 1:
             extra = sorted(set(data) - {"scene"})
-            raise SceneError(extra[0], "unknown table in a scene file (only [scene] is allowed)")
+            if not isinstance(data[extra[0]], dict):
+                raise InputError(f"scene file {path}", f"key '{extra[0]}' is outside [scene] "
+                                 "(put every key under [scene], or none)")
+            raise InputError(f"scene file {path}", f"unknown table [{extra[0]}] (only [scene] "
+                             "is allowed)")
     values.update(overrides or {})
     return Scene.from_dict(values)

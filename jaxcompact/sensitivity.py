@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from .scene import Scene, SceneError
+from .scene import InputError, Scene
 
 #: Parameters one can differentiate by, with the exponents of (sigma_c, p, sigma_e) in the
 #: reduced f_c and pressure and of sigma_e in the initial reduced velocities.
@@ -98,7 +98,7 @@ class Differentiable:
         from .simulation import Compaction
 
         if steps < 1:
-            raise SceneError("--steps", f"must be >= 1, got {steps}")
+            raise InputError("--steps", f"must be >= 1, got {steps}")
         self.jax = _jax()
         self.scene = scene
         self.steps = steps
@@ -199,14 +199,14 @@ def sensitivity(scene: Scene, wrt: list[str], steps: int, mode: str = "forward",
     """
     for name in wrt:
         if name not in PARAMETERS:
-            raise SceneError("--wrt", f"must be one of {', '.join(PARAMETERS)}, got {name!r}")
+            raise InputError("--wrt", f"must be one of {', '.join(PARAMETERS)}, got {name!r}")
     if not wrt:
-        raise SceneError("--wrt", "name at least one parameter")
+        raise InputError("--wrt", "name at least one parameter")
     if mode not in ("forward", "reverse"):
-        raise SceneError("--mode", f'must be "forward" or "reverse", got {mode!r}')
+        raise InputError("--mode", f'must be "forward" or "reverse", got {mode!r}')
     wrt = list(dict.fromkeys(wrt))
     if "sigma_c" in wrt and scene.sigma_c_mpa == 0:
-        raise SceneError("--wrt", "sigma_c = 0 has no logarithm (adhesion is switched off)")
+        raise InputError("--wrt", "sigma_c = 0 has no logarithm (adhesion is switched off)")
     multiplier = 2.0
     while True:
         model = Differentiable(scene, steps, configuration, capacity_multiplier=multiplier)
@@ -304,15 +304,15 @@ def ensemble_slope(scene: Scene, wrt: str, h: float = 0.1, seeds: int = 8,
     from .batch import Batch
 
     if wrt not in PARAMETERS:
-        raise SceneError("--wrt", f"must be one of {', '.join(PARAMETERS)}, got {wrt!r}")
+        raise InputError("--wrt", f"must be one of {', '.join(PARAMETERS)}, got {wrt!r}")
     if not h > 0:
-        raise SceneError("h", f"must be > 0, got {h}")
+        raise InputError("h", f"must be > 0, got {h}")
     if seeds < 2:
-        raise SceneError("seeds", f"needs at least 2 seeds for an error bar, got {seeds}")
+        raise InputError("seeds", f"needs at least 2 seeds for an error bar, got {seeds}")
     key = {"sigma_c": "sigma_c_mpa", "pressure": "pressure_mpa", "sigma_e": "sigma_e_mpa"}[wrt]
     value = getattr(scene, key)
     if value <= 0:
-        raise SceneError("--wrt", f"{key} = {value} has no logarithm")
+        raise InputError("--wrt", f"{key} = {value} has no logarithm")
     scenes = []
     for k in range(seeds):
         for sign in (1, -1):

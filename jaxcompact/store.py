@@ -25,6 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from .scene import InputError
+
 SCHEMA_VERSION = 1
 
 
@@ -90,11 +92,18 @@ def read_runs(path: str | Path) -> dict[str, dict[str, Any]]:
     parts = path.with_name(path.name + ".parts")
     if parts.exists():
         files += sorted(parts.glob("*.h5"))
+    elif not path.is_file():
+        raise InputError(f"file {path}", "does not exist" if not path.exists()
+                         else "is not a file")
     if not path.exists() and len(files) > 1:
         files = files[1:]
     out: dict[str, dict[str, Any]] = {}
     for name in files:
-        with h5py.File(name, "r") as fh:
+        try:
+            fh = h5py.File(name, "r")
+        except OSError as err:
+            raise InputError(f"file {name}", f"is not a readable HDF5 file ({err})") from None
+        with fh:
             version = int(fh.attrs.get("schema_version", -1))
             if version != SCHEMA_VERSION:
                 raise ValueError(f"{name}: schema_version {version}, expected {SCHEMA_VERSION}")
@@ -241,6 +250,13 @@ class CampaignStore:
 
 def run_statuses(path: str | Path) -> dict[str, str]:
     """run_id -> status of every run in a campaign file and its unmerged parts."""
+    return {rid: attrs["status"] for rid, attrs in run_attributes(path, ("status",)).items()}
+
+
+def run_attributes(path: str | Path, keys=("status", "converged", "stop_ratio")
+                   ) -> dict[str, dict[str, Any]]:
+    """run_id -> the named attributes of every run in a campaign file and its unmerged parts,
+    without reading any dataset (a missing status reads as "done", others as None)."""
     import h5py
 
     path = Path(path)
@@ -248,9 +264,10 @@ def run_statuses(path: str | Path) -> dict[str, str]:
     parts = path.with_name(path.name + ".parts")
     if parts.exists():
         files += sorted(parts.glob("*.h5"))
-    out: dict[str, str] = {}
+    out: dict[str, dict[str, Any]] = {}
     for name in files:
         with h5py.File(name, "r") as fh:
             for rid, group in fh["runs"].items():
-                out[rid] = _plain(group.attrs.get("status", "done"))
+                out[rid] = {k: _plain(group.attrs.get(k, "done" if k == "status" else None))
+                            for k in keys}
     return out

@@ -29,7 +29,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from .scene import KEYS, Scene, SceneError
+from .scene import KEYS, InputError, Scene, SceneError, suggest, unknown_key
 
 #: XLA settings for one-thread workers: small systems run faster one per core than split
 #: over two (measured in the throughput benchmark), so a CPU cluster runs one per core.
@@ -46,30 +46,34 @@ class Campaign:
 def load_sweep(path: str | Path, overrides: dict[str, Any] | None = None) -> Campaign:
     """Read and validate a sweep file; every scene is checked before anything runs."""
     path = Path(path)
+    source = f"sweep file {path}"
     try:
         text = path.read_text()
         data = tomllib.loads(text)
     except FileNotFoundError:
-        raise SceneError("path", f"sweep file {path} does not exist") from None
+        raise InputError(source, "does not exist") from None
+    except IsADirectoryError:
+        raise InputError(source, "is a directory, not a TOML file") from None
     except tomllib.TOMLDecodeError as err:
-        raise SceneError("path", f"{path} is not valid TOML: {err}") from None
-    extra = sorted(set(data) - {"scene", "grid", "point"})
+        raise InputError(source, f"not valid TOML: {err}") from None
+    tables = ("scene", "grid", "point")
+    extra = sorted(set(data) - set(tables))
     if extra:
-        raise SceneError(extra[0], "unknown table in a sweep file (allowed: [scene], [grid], "
-                                   "[[point]])")
+        raise InputError(source, f"unknown table [{extra[0]}]{suggest(extra[0], tables)} "
+                                 "(allowed: [scene], [grid], [[point]])")
     base = dict(data.get("scene", {}))
     grid = dict(data.get("grid", {}))
     replicas = grid.pop("replicas", 1)
     if isinstance(replicas, bool) or not isinstance(replicas, int) or replicas < 1:
-        raise SceneError("replicas", f"must be an integer >= 1, got {replicas!r}")
+        raise InputError(source, f"[grid] replicas must be an integer >= 1, got {replicas!r}")
     for key, values in grid.items():
         if key not in KEYS:
-            raise SceneError(key, f"unknown key in [grid]; known keys are {', '.join(KEYS)}")
+            raise unknown_key(key, " in [grid]")
         if not isinstance(values, list) or not values:
             raise SceneError(key, f"[grid] values must be a non-empty list, got {values!r}")
     points = data.get("point", [])
     if not isinstance(points, list) or not all(isinstance(p, dict) for p in points):
-        raise SceneError("point", "[[point]] must be an array of tables")
+        raise InputError(source, "[[point]] must be an array of tables")
     combos: list[dict[str, Any]] = []
     if grid:
         keys = list(grid)
@@ -91,8 +95,9 @@ def load_sweep(path: str | Path, overrides: dict[str, Any] | None = None) -> Cam
             try:
                 scene = Scene.from_dict(values)
             except SceneError as err:
-                where = ", ".join(f"{k} = {v!r}" for k, v in combo.items())
-                raise SceneError(err.key, f"{err} (campaign point {number}: {where})") from None
+                where = ", ".join(f"{k} = {v!r}" for k, v in combo.items()) or "[scene]"
+                raise SceneError(err.key, f"{err.message} (campaign point {number}: {where})") \
+                    from None
             rid = run_id(scene)
             if rid not in seen:
                 seen.add(rid)
@@ -189,11 +194,11 @@ def run_campaign(campaign: Campaign, out: str | Path, batch: int = 16,
 
     log = log or (lambda msg: print(msg, file=sys.stderr))
     if batch < 1:
-        raise SceneError("--batch", f"must be >= 1, got {batch}")
+        raise InputError("--batch", f"must be >= 1, got {batch}")
     if executor not in ("local", "dask"):
-        raise SceneError("--executor", f'must be "local" or "dask", got {executor!r}')
+        raise InputError("--executor", f'must be "local" or "dask", got {executor!r}')
     if order not in ("spread", "file"):
-        raise SceneError("--order", f'must be "spread" or "file", got {order!r}')
+        raise InputError("--order", f'must be "spread" or "file", got {order!r}')
     attrs = {"campaign": campaign.name, "campaign_toml": campaign.text}
     store = CampaignStore(out, attrs, with_configuration=with_configuration)
     try:

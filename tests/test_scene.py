@@ -7,7 +7,13 @@ import sys
 import pytest
 
 from jaxcompact.cli import main
-from jaxcompact.scene import Scene, SceneError, alpha_from_restitution, load_scene
+from jaxcompact.scene import (
+    InputError,
+    Scene,
+    SceneError,
+    alpha_from_restitution,
+    load_scene,
+)
 
 BAD = [
     ("n_particles", 1, ">= 2"),
@@ -87,17 +93,42 @@ def test_scene_file_and_overrides(tmp_path):
     scene = load_scene(path, {"seed": 3})
     assert (scene.n_particles, scene.pressure_mpa, scene.seed) == (40, 0.5, 3)
     path.write_text("[scene]\nn_particles = 40\n[grid]\nx = [1]\n")
-    with pytest.raises(SceneError, match="unknown table"):
+    with pytest.raises(InputError, match=r"unknown table \[grid\]"):
+        load_scene(path)
+    path.write_text("seed = 1\n[scene]\nn_particles = 40\n")
+    with pytest.raises(InputError, match="'seed' is outside \\[scene\\]"):
         load_scene(path)
     path.write_text("n_particles = \n")
-    with pytest.raises(SceneError, match="not valid TOML"):
+    with pytest.raises(InputError, match="not valid TOML") as err:
         load_scene(path)
+    assert err.value.source == f"scene file {path}"
+
+
+@pytest.mark.parametrize("key, near", [
+    ("sigma_c", "sigma_c_mpa"),
+    ("presure_mpa", "pressure_mpa"),
+    ("n_particle", "n_particles"),
+])
+def test_unknown_key_suggests_the_nearest(key, near):
+    with pytest.raises(SceneError) as err:
+        Scene.from_dict({key: 1.0})
+    assert err.value.key == key
+    assert str(err.value) == f"scene key '{key}': unknown key (did you mean '{near}'?)"
+
+
+def test_unknown_key_without_a_near_one_points_to_the_list():
+    with pytest.raises(SceneError) as err:
+        Scene.from_dict({"colour": "red"})
+    assert "did you mean" not in str(err.value)
+    assert "'jaxcompact run --help' lists the scene keys" in str(err.value)
+    assert len(str(err.value)) < 100
 
 
 @pytest.mark.parametrize("setting, message", [
     ("pressure_mpa=-1", "'pressure_mpa': must be > 0"),
     ("walls=open", "'walls'"),
-    ("nonsense", "--set takes key=value"),
+    ("nonsense", "--set: takes key=value, got 'nonsense'"),
+    ("sigma_c=2", "scene key 'sigma_c': unknown key (did you mean 'sigma_c_mpa'?)"),
     ("dtype=7", "'dtype': must be a string"),
 ])
 def test_cli_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, setting, message):
@@ -121,3 +152,47 @@ def test_cli_rejects_bad_input_without_loading_jax(tmp_path):
                           timeout=60)
     assert "does not exist" in proc.stderr
     assert proc.stdout.split() == ["2", "False", "False"]
+
+
+def _run_cli(capsys, *argv):
+    code = main(list(argv))
+    return code, capsys.readouterr().err
+
+
+def test_cli_missing_scene_file_is_named_as_a_file(tmp_path, capsys):
+    code, err = _run_cli(capsys, "run", str(tmp_path / "nope.toml"), "--out",
+                         str(tmp_path / "o.h5"))
+    assert code == 2
+    assert err == f"jaxcompact: error: scene file {tmp_path / 'nope.toml'}: does not exist\n"
+    assert not (tmp_path / "o.h5").exists()
+
+
+def test_cli_bad_toml_is_named_as_a_file(tmp_path, capsys):
+    scene = tmp_path / "s.toml"
+    scene.write_text("n_particles = 40\npressure_mpa = \n")
+    code, err = _run_cli(capsys, "run", str(scene), "--out", str(tmp_path / "o.h5"))
+    assert code == 2
+    assert err.startswith(f"jaxcompact: error: scene file {scene}: not valid TOML: ")
+    assert "line 2" in err and "scene key" not in err
+    assert not (tmp_path / "o.h5").exists()
+
+
+@pytest.mark.parametrize("out, message", [
+    ("missing_dir/o.h5", "--out: directory {tmp}/missing_dir does not exist"),
+    (".", "--out: {tmp} is a directory; give a file name such as {tmp}/run.h5"),
+])
+def test_cli_bad_out_is_named_as_an_option(tmp_path, capsys, out, message):
+    scene = tmp_path / "s.toml"
+    scene.write_text("n_particles = 40\n")
+    target = tmp_path / out if out != "." else tmp_path
+    before = sorted(tmp_path.iterdir())
+    code, err = _run_cli(capsys, "run", str(scene), "--out", str(target))
+    assert code == 2
+    assert err == "jaxcompact: error: " + message.format(tmp=tmp_path) + "\n"
+    assert sorted(tmp_path.iterdir()) == before
+
+
+def test_cli_missing_campaign_file_is_named_as_a_file(tmp_path, capsys):
+    code, err = _run_cli(capsys, "show", str(tmp_path / "none.h5"))
+    assert code == 2
+    assert err == f"jaxcompact: error: file {tmp_path / 'none.h5'}: does not exist\n"

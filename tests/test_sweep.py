@@ -300,14 +300,15 @@ def test_sweep_file_expands_grid_replicas_and_points(tmp_path):
     assert all(s.max_steps == 10 and s.n_particles == 40 for s in campaign.scenes)
 
 
-@pytest.mark.parametrize("text, key", [
-    ("[grid]\nsigma_c_mpa = 1.0\n", "sigma_c_mpa"),
-    ("[grid]\nsigma_cc = [1.0]\n", "sigma_cc"),
-    ("[grid]\nreplicas = 0\n", "replicas"),
-    ("[grid]\npressure_mpa = [0.1, -1.0]\n", "pressure_mpa"),
-    ("[runs]\nx = 1\n", "runs"),
+@pytest.mark.parametrize("text, key, message", [
+    ("[grid]\nsigma_c_mpa = 1.0\n", "sigma_c_mpa",
+     "[grid] values must be a non-empty list, got 1.0"),
+    ("[grid]\nsigma_cc = [1.0]\n", "sigma_cc", "unknown key in [grid] (did you mean "
+                                               "'sigma_c_mpa'?)"),
+    ("[grid]\npressure_mpa = [0.1, -1.0]\n", "pressure_mpa",
+     "must be > 0, got -1.0 (campaign point 1: pressure_mpa = -1.0)"),
 ])
-def test_bad_sweep_files_name_the_key(tmp_path, text, key):
+def test_bad_sweep_files_name_the_key(tmp_path, text, key, message):
     from jaxcompact.sweep import load_sweep
 
     path = tmp_path / "bad.toml"
@@ -315,6 +316,25 @@ def test_bad_sweep_files_name_the_key(tmp_path, text, key):
     with pytest.raises(SceneError) as err:
         load_sweep(path)
     assert err.value.key == key
+    assert str(err.value) == f"scene key '{key}': {message}"
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[grid]\nreplicas = 0\n", "[grid] replicas must be an integer >= 1, got 0"),
+    ("[scenes]\nx = 1\n", "unknown table [scenes] (did you mean 'scene'?) (allowed: "
+                           "[scene], [grid], [[point]])"),
+    ("[scene\n", "not valid TOML: "),
+])
+def test_bad_sweep_files_name_the_file(tmp_path, text, message):
+    from jaxcompact.scene import InputError
+    from jaxcompact.sweep import load_sweep
+
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(InputError) as err:
+        load_sweep(path)
+    assert err.value.source == f"sweep file {path}"
+    assert str(err.value).startswith(f"sweep file {path}: {message}")
 
 
 def test_cli_sweep_rejects_bad_input_without_writing(tmp_path):
