@@ -111,10 +111,10 @@ def cmd_sweep(args) -> int:
           f"{summary['traces']} compilation(s) of the batched step)")
     if judged and converged < len(judged) / 2:
         lead = ("none" if converged == 0 else f"only {converged}") + f" of {len(judged)}"
-        print(f"warning: {lead} done runs converged: the others hit max_steps before their "
-              "stop rule. 'fit' and 'figures' leave them out of the fits unless given "
-              "--include-unconverged; to let them finish, raise max_steps (--set "
-              "max_steps=...) and write to a new --out", file=sys.stderr)
+        print(f"warning: {lead} done runs converged ({len(judged) - converged} hit "
+              "max_steps before their stop rule). 'fit' and 'figures' leave them out of "
+              "the fits unless given --include-unconverged; to let them finish, raise "
+              "max_steps (--set max_steps=...) and write to a new --out", file=sys.stderr)
     return 0 if pending == 0 and failed == 0 else 1
 
 

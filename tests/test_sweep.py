@@ -245,6 +245,28 @@ def test_dask_executor_stores_what_local_stores(tmp_path):
                                    rtol=0, atol=1e-9)
 
 
+def test_sweep_says_when_no_run_converged(tmp_path, capsys):
+    from jaxcompact.cli import main
+    from jaxcompact.store import read_runs
+
+    # The dask test's local campaign (same shape, so no new compilation): 500 steps are
+    # too few for the stop rule at any point.
+    sweep = tmp_path / "short.toml"
+    sweep.write_text(SWEEP.format(steps=500).replace("[0.05, 1.0, 10.0]", "[0.05, 10.0]")
+                     .replace("[0.1, 1.0]", "[0.5]"))
+    out = tmp_path / "short.h5"
+    assert main(["sweep", str(sweep), "--out", str(out), "--batch", "2"]) == 0
+    captured = capsys.readouterr()
+    assert [r["attrs"]["stop_reason"] for r in read_runs(out).values()] == ["max_steps"] * 2
+    assert "2 done (0 of 2 converged), 0 failed, 0 pending of 2 runs" in captured.out
+    warning = [line for line in captured.err.splitlines() if line.startswith("warning:")]
+    assert warning == [
+        "warning: none of 2 done runs converged (2 hit max_steps before their stop rule). "
+        "'fit' and 'figures' leave them out of the fits unless given "
+        "--include-unconverged; to let them finish, raise max_steps (--set max_steps=...) "
+        "and write to a new --out"]
+
+
 def test_batch_axis_is_split_over_two_devices(tmp_path, runs):
     single, _ = runs
     script = textwrap.dedent(f"""
