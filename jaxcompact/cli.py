@@ -9,12 +9,24 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+import textwrap
 from pathlib import Path
 
-from .scene import KEYS, InputError, SceneError, load_scene, parse_value
+from .scene import KEYS, InputError, SceneError, key_help, load_scene, parse_value
 
-SCENE_HELP = "\n".join(f"  {key:<22s} {desc} (default {default!r})"
-                       for key, (_, default, desc) in KEYS.items())
+
+def _scene_help() -> str:
+    indent = " " * 25
+    return "\n".join(textwrap.fill(key_help(key), width=100, initial_indent=f"  {key:<22s} ",
+                                   subsequent_indent=indent) for key in KEYS)
+
+
+def _para(text: str) -> str:
+    """Wrapped the way argparse wraps, for the raw-text formatter the key tables need."""
+    return textwrap.fill(text, width=79)
+
+
+SCENE_HELP = _scene_help()
 
 
 def _overrides(pairs: list[str]) -> dict:
@@ -159,30 +171,57 @@ def cmd_sensitivity(args) -> int:
     return 0
 
 
+#: show's default table: (header, attribute, width, format); it fits 100 columns.
+SHOW_COLUMNS = [("sigma_c", "sigma_c_mpa", 8, "{:.4g}"), ("p", "pressure_mpa", 6, "{:.3g}"),
+                ("sigma_e", "sigma_e_mpa", 9, "{:.4g}"), ("N", "n_particles", 6, "{}"),
+                ("status", "status", 6, "{}"), ("conv", "converged", 4, "{}"),
+                ("steps", "steps", 8, "{}"), ("e", "void_ratio", 7, "{:.4f}"),
+                ("Z", "Z", 6, "{:.3f}"), ("Z+", "Z_plus", 6, "{:.3f}"),
+                ("Z-", "Z_minus", 6, "{:.3f}")]
+#: show --wide: every scalar under its attribute name.
+WIDE_COLUMNS = ["sigma_c_mpa", "pressure_mpa", "sigma_e_mpa", "n_particles", "seed", "status",
+                "converged", "stop_reason", "steps", "void_ratio", "Z", "Z_plus", "Z_minus",
+                "beta_plus", "beta_minus"]
+
+
+def _cell(value, width: int, fmt: str = "{:.5g}") -> str:
+    if isinstance(value, bool):
+        text = "yes" if value else "no"
+    elif isinstance(value, float):
+        text = fmt.format(value)
+    else:
+        text = str(value)
+    return f"{text:>{width}s}"
+
+
 def cmd_show(args) -> int:
     from .store import read_runs
 
     runs = read_runs(args.file)
-    cols = ["sigma_c_mpa", "pressure_mpa", "sigma_e_mpa", "n_particles", "status", "converged",
-            "steps", "void_ratio", "Z", "Z_plus", "Z_minus", "beta_plus", "beta_minus"]
-    print("run_id            " + " ".join(f"{c:>12s}" for c in cols))
 
     def order(item):
         attrs = item[1]["attrs"]
         return tuple(attrs.get(k, 0) for k in ("n_particles", "sigma_c_mpa", "pressure_mpa",
                                                 "sigma_e_mpa", "seed")) + (item[0],)
 
-    for rid, run in sorted(runs.items(), key=order):
-        attrs = run["attrs"]
-        cells = []
-        for c in cols:
-            v = attrs.get(c, "")
-            cells.append(f"{v:>12.5g}" if isinstance(v, float) else f"{str(v):>12s}")
-        print(f"{rid:<18s}" + " ".join(cells))
-    statuses = [run["attrs"].get("status") for run in runs.values()]
-    converged = sum(bool(run["attrs"].get("converged")) for run in runs.values())
+    rows = [(rid, run["attrs"]) for rid, run in sorted(runs.items(), key=order)]
+    sizes = sorted({attrs.get("n_particles") for _, attrs in rows}, key=str)
+    if args.wide:
+        columns = [(c, c, max(len(c), 11), "{:.5g}") for c in WIDE_COLUMNS]
+    else:
+        # One N for the whole file is said once, above the table, not in every row.
+        columns = [c for c in SHOW_COLUMNS if c[0] != "N" or len(sizes) > 1]
+    print("run_id           " + " ".join(f"{h:>{w}s}" for h, _, w, _ in columns))
+    for rid, attrs in rows:
+        print(f"{rid:<16s} " + " ".join(_cell(attrs.get(a, ""), w, f) for _, a, w, f in columns))
+    statuses = [attrs.get("status") for _, attrs in rows]
+    converged = sum(bool(attrs.get("converged")) for _, attrs in rows)
     print(f"{len(runs)} runs: {statuses.count('done')} done ({converged} converged), "
           f"{statuses.count('failed')} failed")
+    if not args.wide and rows:
+        print(("" if len(sizes) > 1 else f"N = {sizes[0]}; ") + "sigma_c, p, sigma_e in MPa; "
+              "e: void ratio; conv: converged")
+        print("--wide adds seed, stop_reason and the tail exponents beta+ and beta-")
     return 0
 
 
@@ -295,9 +334,9 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser(
         "run", help="run one compaction and write RUN.h5",
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        description="Run one compaction described by a scene file (live progress on stderr, "
-                    "a summary on stdout). Exit code 0: done; 1: the run failed (written "
-                    "with status 'failed'); 2: bad input (nothing written).",
+        description=_para("Run one compaction described by a scene file (live progress on "
+                          "stderr, a summary on stdout). Exit code 0: done; 1: the run failed "
+                          "(written with status 'failed'); 2: bad input (nothing written)."),
         epilog="Scene keys:\n" + SCENE_HELP)
     run.add_argument("scene", help="scene TOML file")
     run.add_argument("--out", required=True, help="HDF5 file to write (replaced atomically)")
@@ -306,15 +345,18 @@ def build_parser() -> argparse.ArgumentParser:
     sweep = sub.add_parser(
         "sweep", help="run (or resume) a campaign and write CAMPAIGN.h5",
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        description="Run every point of a sweep file that CAMPAIGN.h5 does not hold yet. "
-                    "Scenes that share N, dtype, physics switches and box run as one "
-                    "compiled, vmapped batch whose finished slots are refilled. Each finished "
-                    "run is stored at once and atomically: a killed sweep loses only the runs "
-                    "in flight, and rerunning the same command resumes it. Exit code 0: all "
-                    "runs done; 1: some failed or are still pending; 2: bad input.",
-        epilog="Sweep file: a [scene] table of base keys, a [grid] table of lists (their "
-               "Cartesian product; 'replicas = k' repeats each point with k seeds) and "
-               "optional [[point]] tables.\n\nScene keys:\n" + SCENE_HELP)
+        description=_para("Run every point of a sweep file that CAMPAIGN.h5 does not hold "
+                          "yet. Scenes that share N, dtype, physics switches and box run as "
+                          "one compiled, vmapped batch whose finished slots are refilled. "
+                          "Each finished run is stored at once and atomically: a killed sweep "
+                          "loses only the runs in flight, and rerunning the same command "
+                          "resumes it. The last line counts the runs done, converged, failed "
+                          "and pending. Exit code 0: all runs done; 1: some failed or are "
+                          "still pending; 2: bad input."),
+        epilog=_para("Sweep file: a [scene] table of base keys, a [grid] table of lists "
+                     "(their Cartesian product; 'replicas = k' repeats each point with k "
+                     "seeds) and optional [[point]] tables.") + "\n\nScene keys:\n"
+        + SCENE_HELP)
     sweep.add_argument("sweep", help="sweep TOML file")
     sweep.add_argument("--out", required=True, help="campaign HDF5 file (created or resumed)")
     sweep.add_argument("--batch", type=int, default=16,
@@ -345,14 +387,14 @@ def build_parser() -> argparse.ArgumentParser:
     sens = sub.add_parser(
         "sensitivity", help="derivatives of the void ratio with respect to ln parameters",
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        description="Differentiate the void ratio (and packing fraction) after exactly "
-                    "--steps steps with respect to the log of sigma_e, sigma_c or the "
-                    "pressure, through the compiled simulation (forward: jax.jvp, memory "
-                    "as a forward run; reverse: jax.grad through a checkpointed scan, memory "
-                    "~ sqrt(steps)). Physical inputs other than the named parameter are held "
-                    "fixed, so the result equals the central difference of two "
-                    "'jaxcompact run's with max_steps = STEPS and stop_ratio = 0. Exit code "
-                    "2: bad input.",
+        description=_para("Differentiate the void ratio (and packing fraction) after "
+                          "exactly --steps steps with respect to the log of sigma_e, sigma_c "
+                          "or the pressure, through the compiled simulation (forward: "
+                          "jax.jvp, memory as a forward run; reverse: jax.grad through a "
+                          "checkpointed scan, memory ~ sqrt(steps)). Physical inputs other "
+                          "than the named parameter are held fixed, so the result equals the "
+                          "central difference of two 'jaxcompact run's with max_steps = STEPS "
+                          "and stop_ratio = 0. Exit code 2: bad input."),
         epilog="Scene keys:\n" + SCENE_HELP)
     sens.add_argument("scene", help="scene TOML file")
     sens.add_argument("--wrt", action="append", default=[],
@@ -400,8 +442,17 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("--run", default=None, metavar="ID", help="the run to export")
     export.add_argument("--vtk", required=True, metavar="DIR", help="output folder")
     export.set_defaults(func=cmd_export)
-    show = sub.add_parser("show", help="print a table of the runs in an HDF5 file")
-    show.add_argument("file")
+    show = sub.add_parser(
+        "show", help="print a table of the runs in an HDF5 file",
+        description="Print one line per run of a run or campaign file (unmerged parts of a "
+                    "running sweep included): the scene's sigma_c, p and sigma_e, status, "
+                    "whether it converged, steps, void ratio e and coordination Z, Z+, Z-, "
+                    "then counts of done, converged and failed runs. Exit code 2: bad input.")
+    show.add_argument("file", help="run or campaign HDF5 file")
+    show.add_argument("--wide", action="store_true",
+                      help="every stored scalar under its attribute name, with seed, "
+                           "stop_reason and the force-tail exponents beta+ and beta- (wider "
+                           "than 100 columns)")
     show.set_defaults(func=cmd_show)
     return parser
 
@@ -414,6 +465,10 @@ def main(argv: list[str] | None = None) -> int:
     except (SceneError, InputError) as err:
         print(f"jaxcompact: error: {err}", file=sys.stderr)
         return 2
+    except BrokenPipeError:
+        # Output piped into head and the like: the reader has what it wanted.
+        sys.stderr.close()
+        return 0
     except (FileNotFoundError, ValueError, OSError) as err:
         print(f"jaxcompact: error: {err}", file=sys.stderr)
         return 2

@@ -53,7 +53,15 @@ def test_show_prints_the_runs(run_file, capsys):
     _, out = run_file
     assert main(["show", str(out)]) == 0
     text = capsys.readouterr().out
-    assert "run-" in text and "void_ratio" in text
+    header, row = text.splitlines()[:2]
+    assert header.split() == ["run_id", "sigma_c", "p", "sigma_e", "status", "conv", "steps",
+                              "e", "Z", "Z+", "Z-"]
+    assert row.split()[:4] == [next(iter(read_runs(out))), "1", "0.5", "1000"]
+    assert "N = 40;" in text
+    assert max(len(line) for line in text.splitlines()) <= 100
+    assert main(["show", "--wide", str(out)]) == 0
+    wide = capsys.readouterr().out
+    assert {"seed", "stop_reason", "beta_plus", "beta_minus"} <= set(wide.split())
 
 
 def test_restart_from_a_stored_state_continues_the_same_system(run_file, tmp_path):

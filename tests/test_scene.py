@@ -196,3 +196,22 @@ def test_cli_missing_campaign_file_is_named_as_a_file(tmp_path, capsys):
     code, err = _run_cli(capsys, "show", str(tmp_path / "none.h5"))
     assert code == 2
     assert err == f"jaxcompact: error: file {tmp_path / 'none.h5'}: does not exist\n"
+
+
+@pytest.mark.parametrize("command", ["run", "sweep", "sensitivity", "show", "fit", "figures"])
+def test_help_is_wrapped_and_shows_readable_defaults(command, capsys, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "100")
+    with pytest.raises(SystemExit):
+        main([command, "--help"])
+    text = capsys.readouterr().out
+    assert max(len(line) for line in text.splitlines()) <= 100
+    description = text.split("\n\n")[1]
+    assert not description.startswith("positional"), "no description"
+    assert "default None" not in text
+    assert "0.00017543859649122808" not in text
+    if command == "run":
+        flat = " ".join(text.split())  # as read, whatever the wrapping
+        assert "(default 0.2481, from restitution sqrt(0.2))" in flat
+        assert "(default sqrt(0.2) = 0.4472)" in flat
+        assert "(default 0.01/57 = 0.0001754)" in flat
+        assert "(default 2e-7)" in flat
