@@ -23,6 +23,7 @@ import dataclasses
 import itertools
 import os
 import sys
+import tempfile
 import time
 import tomllib
 from collections.abc import Callable
@@ -264,22 +265,30 @@ def _run_local(groups, batch, keep, progress, deadline, log) -> None:
 
 
 def _dask_client(scheduler, workers):
+    """A client, the LocalCluster it started (or None) and that cluster's scratch folder."""
     from distributed import Client, LocalCluster
 
     if scheduler:
-        return Client(scheduler), None
+        return Client(scheduler), None, None
     n = workers or os.cpu_count() or 1
-    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                           dashboard_address=None,
-                           env={"XLA_FLAGS": SINGLE_THREAD_XLA, "JAX_PLATFORMS": "cpu"})
-    return Client(cluster), cluster
+    # Dask's default scratch space, a dask-scratch-space folder in the system temporary
+    # directory, outlives the cluster; this one goes with it.
+    scratch = tempfile.TemporaryDirectory(prefix="jaxcompact-dask-")
+    try:
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                               dashboard_address=None, local_directory=scratch.name,
+                               env={"XLA_FLAGS": SINGLE_THREAD_XLA, "JAX_PLATFORMS": "cpu"})
+    except BaseException:
+        scratch.cleanup()
+        raise
+    return Client(cluster), cluster, scratch
 
 
 def _run_dask(groups, batch, keep, progress, scheduler, workers, task_size, deadline,
               log) -> None:
     from distributed import as_completed
 
-    client, cluster = _dask_client(scheduler, workers)
+    client, cluster, scratch = _dask_client(scheduler, workers)
     try:
         log(f"dask: {len(client.scheduler_info()['workers'])} workers at "
             f"{client.scheduler.address}")
@@ -309,6 +318,8 @@ def _run_dask(groups, batch, keep, progress, scheduler, workers, task_size, dead
         client.close()
         if cluster is not None:
             cluster.close()
+        if scratch is not None:
+            scratch.cleanup()
 
 
 def describe(campaign: Campaign) -> str:

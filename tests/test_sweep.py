@@ -220,10 +220,18 @@ def test_killed_sweep_resumes_without_loss_or_duplicates(tmp_path):
     assert again.returncode == 0 and "6 of 6 runs already stored" in again.stderr
 
 
-def test_dask_executor_stores_what_local_stores(tmp_path):
+def test_dask_executor_stores_what_local_stores(tmp_path, monkeypatch):
     pytest.importorskip("distributed")
+    import tempfile
+
     from jaxcompact.store import read_runs
     from jaxcompact.sweep import load_sweep, run_campaign
+
+    # Dask's default scratch folder would land in the system temporary directory, here
+    # this folder, and stay after the sweep.
+    system_tmp = tmp_path / "system_tmp"
+    system_tmp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(system_tmp))
 
     sweep = tmp_path / "dask.toml"
     sweep.write_text(SWEEP.format(steps=500).replace("[0.05, 1.0, 10.0]", "[0.05, 10.0]")
@@ -233,6 +241,7 @@ def test_dask_executor_stores_what_local_stores(tmp_path):
     run_campaign(campaign, tmp_path / "local.h5", batch=2, log=quiet)
     run_campaign(campaign, tmp_path / "dask.h5", batch=2, executor="dask", workers=1,
                  log=quiet)
+    assert list(system_tmp.iterdir()) == []
     local, dask = read_runs(tmp_path / "local.h5"), read_runs(tmp_path / "dask.h5")
     assert sorted(local) == sorted(dask) and len(local) == 2
     for rid in local:
