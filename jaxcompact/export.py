@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .scene import InputError
 from .store import read_runs
 
 _CONFIG = ("positions", "velocities", "spins", "contacts")
@@ -51,12 +52,21 @@ def export_vtk(path: str | Path, out_dir: str | Path, run_id: str | None = None)
     return files
 
 
+def _meshio():
+    try:
+        import meshio
+    except ImportError:
+        raise InputError("export", "needs the optional package meshio: pip install -e "
+                                   "\".[vtk]\" (or pip install meshio)") from None
+    return meshio
+
+
 def _has_configuration(run: dict) -> bool:
     return all(key in run.get("final", {}) for key in _CONFIG)
 
 
 def _export_run(rid: str, run: dict, out_dir: Path) -> list[Path]:
-    import meshio
+    meshio = _meshio()
 
     if not _has_configuration(run):
         raise ValueError(f"run {rid} was stored without a configuration (no final/positions); "
@@ -95,7 +105,7 @@ def _export_run(rid: str, run: dict, out_dir: Path) -> list[Path]:
 
 def _walls_mesh(run: dict):
     """Six quads, wall k = [x_lo, y_lo, z_lo, x_hi, y_hi, z_hi][k], from the last wall row."""
-    import meshio
+    meshio = _meshio()
 
     final = run["final"]
     if "walls" in run.get("series", {}) and len(run["series"]["walls"]):

@@ -142,3 +142,16 @@ def test_run_without_contacts_still_exports(result, tmp_path):
     assert len(files) == 3
     particles = meshio.read(tmp_path / "particles.vtu")
     assert not particles.point_data["coordination"].any()
+
+
+def test_export_without_meshio_names_the_extra(monkeypatch):
+    import sys
+
+    from jaxcompact import export
+    from jaxcompact.scene import InputError
+
+    monkeypatch.setitem(sys.modules, "meshio", None)  # import meshio now fails
+    with pytest.raises(InputError) as err:
+        export._meshio()
+    assert str(err.value) == ('export: needs the optional package meshio: pip install -e '
+                              '".[vtk]" (or pip install meshio)')
