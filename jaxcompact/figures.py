@@ -14,13 +14,16 @@ from pathlib import Path
 import numpy as np
 
 LABELS = {
-    "void_ratio": "$e$", "packing_fraction": r"$\phi$", "Z": "$Z$", "Z_plus": "$Z^+$",
-    "Z_minus": "$Z^-$", "Zm_over_Z": "$Z^-/Z$", "beta_plus": r"$\beta^+$",
-    "beta_minus": r"$\beta^-$", "eta": r"$\eta = \sigma_c/p$",
+    "void_ratio": "void ratio $e$", "packing_fraction": r"packing fraction $\phi$",
+    "Z": "coordination $Z$", "Z_plus": "compressive coordination $Z^+$",
+    "Z_minus": "tensile coordination $Z^-$", "Zm_over_Z": "tensile share $Z^-/Z$",
+    "beta_plus": r"compressive tail exponent $\beta^+$",
+    "beta_minus": r"tensile tail exponent $\beta^-$", "eta": r"$\eta = \sigma_c/p$",
     "eta_star": r"$\eta^* = \sigma_c/\sqrt{p\,\sigma_e}$", "a_eta_star": r"$\alpha_n\,\eta^*$",
     "a14_eta_star": r"$\alpha_n^{1/4}\,\eta^*$", "am14_eta_star": r"$\alpha_n^{-1/4}\,\eta^*$",
-    "e_r": r"$e_r = (e - e_{\min})/(e_{\max} - e_{\min})$",
-    "phi_r": r"$\phi_r = (\phi - \phi_{\min})/(\phi_{\max} - \phi_{\min})$",
+    "e_r": "reduced void ratio\n" r"$e_r = (e - e_{\min})/(e_{\max} - e_{\min})$",
+    "phi_r": "reduced packing fraction\n"
+             r"$\phi_r = (\phi - \phi_{\min})/(\phi_{\max} - \phi_{\min})$",
     "s": "$s = (1 - e_r)/e_r$", "sigma_c": r"$\sigma_c$ [MPa]", "pressure": "$p$ [MPa]",
     "sigma_e": r"$\sigma_e$ [MPa]", "p_crit": r"$p_c = \sigma_c^2/\sigma_e$ [MPa]",
 }
@@ -81,15 +84,55 @@ def _style_axes(ax, xlabel, ylabel, logx=False, logy=False):
 
 
 def _tidy_log_axes(fig):
-    """Minor tick labels (at 2 and 5 only) on log axes spanning under two decades."""
+    """Log axes spanning under two decades label 2 and 5 between the decades, and then the
+    decades in the same plain style (0.1, 0.2, 0.5, 1), not 10^-1 beside 0.2."""
     from matplotlib.ticker import FuncFormatter, NullFormatter
 
     for ax in fig.axes:
         for axis, lim in ((ax.xaxis, ax.get_xlim()), (ax.yaxis, ax.get_ylim())):
             if axis.get_scale() == "log" and min(lim) > 0:
-                wide = abs(math.log10(lim[1] / lim[0])) >= 2
-                axis.set_minor_formatter(NullFormatter() if wide else FuncFormatter(
+                if abs(math.log10(lim[1] / lim[0])) >= 2:
+                    axis.set_minor_formatter(NullFormatter())
+                    continue
+                axis.set_major_formatter(FuncFormatter(lambda v, _: f"${_g(v)}$"))
+                axis.set_minor_formatter(FuncFormatter(
                     lambda v, _: f"${_g(v)}$" if f"{v:.1e}"[:3] in ("2.0", "5.0") else ""))
+
+
+def _pad_edges(fig, inner=0.04):
+    """Move a limit out where a marker drawn inside it sits closer than `inner` (a fraction
+    of the span, in the axis's own scale) to that edge, so no point is half hidden by the
+    frame.  Points outside the limits were cut on purpose and stay cut; curves without
+    markers may run to the edge."""
+    from matplotlib.collections import PathCollection
+
+    for ax in fig.axes:
+        points = [c.get_offsets() for c in ax.collections if isinstance(c, PathCollection)]
+        points += [np.column_stack(line.get_data()) for line in ax.get_lines()
+                   if line.get_marker() not in (None, "", " ", "None")]
+        points = [np.asarray(p, float).reshape(-1, 2) for p in points if np.size(p)]
+        if not points or ax.get_aspect() != "auto":
+            continue
+        xy = np.concatenate(points)
+        for k, (get, put, scale) in enumerate(((ax.get_xlim, ax.set_xlim, ax.get_xscale()),
+                                               (ax.get_ylim, ax.set_ylim, ax.get_yscale()))):
+            lo, hi = sorted(get())
+            fwd = np.log10 if scale == "log" else (lambda v: v)
+            back = (lambda v: 10.0 ** v) if scale == "log" else (lambda v: v)
+            v = xy[:, k]
+            v = v[np.isfinite(v) & (v >= lo) & (v <= hi) & ((v > 0) if scale == "log" else True)]
+            if not len(v) or not (lo > 0 or scale != "log"):
+                continue
+            a, b, vmin, vmax = fwd(lo), fwd(hi), fwd(v.min()), fwd(v.max())
+            span = b - a
+            if span <= 0:
+                continue
+            new_a = min(a, vmin - inner * span) if vmin - a < inner * span else a
+            new_b = max(b, vmax + inner * span) if b - vmax < inner * span else b
+            if (new_a, new_b) != (a, b):
+                inverted = get()[0] > get()[1]
+                limits = (back(new_a), back(new_b))
+                put(limits[::-1] if inverted else limits)
 
 
 def _handles(entries, flagged=None):
@@ -202,9 +245,11 @@ def _scatter_figure(ctx, panels, select, colour, marker, title, overlay):
         raise _Skip(f"no run has a drawable {ys}{why}")
     if overlay is not None:
         overlay(ctx, axes)
-    entries = [(_param(colour, v), {"ls": "", "marker": "o", "color": c})
+    # Legend markers are drawn as the points are: open when no selected run is usable.
+    face = {} if np.any(sel & t["used"]) else {"mfc": "none"}
+    entries = [(_param(colour, v), {"ls": "", "marker": "o", "color": c, **face})
                for v, c in colours.items()]
-    entries += [(_param(marker, v), {"ls": "", "marker": m, "color": GREY})
+    entries += [(_param(marker, v), {"ls": "", "marker": m, "color": GREY, **face})
                 for v, m in markers.items() if marker]
     _legend(fig, entries, f"colour: ${PARAMS[colour][0]}$"
             + (f", marker: ${PARAMS[marker][0]}$" if marker else ""), ctx.flag(sel, FLAG_MARKER))
@@ -290,7 +335,7 @@ def _series_figure(ctx, rows, keys, colour_key, colours, line_of, lines, line_na
                 ctx.curve(ax, i, 1e3 * s["time"], s[key], color=colours[t[colour_key][i]],
                           ls=lines[line_of(i)][0])
     for ax, key in zip(axes, keys, strict=True):
-        _style_axes(ax, "$t$ [ms]", LABELS[key])
+        _style_axes(ax, "time $t$ [ms]", LABELS[key])
     _legend(fig, [(_param(colour_key, v), {"color": c}) for v, c in colours.items()]
             + [(label, {"color": "k", "ls": ls}) for ls, label in lines.values()],
             f"colour: ${PARAMS[colour_key][0]}$, line: {line_name}", ctx.flag(rows, FLAG_CURVE))
@@ -344,7 +389,8 @@ def fig_profiles(ctx):
         ax.set_ylim(0, top)
         ax.set_title(f"{int(np.sum(values > top))} point(s) above {top:.2f} cut off",
                      fontsize=7, color=GREY, loc="right")
-    _style_axes(ax, "$r/L$ (cube of side $2r$ centred in the box)", "$e$ inside the cube")
+    _style_axes(ax, "$r/L$ (cube of side $2r$ centred in the box)",
+                "void ratio $e$ inside the cube")
     _legend(fig, [], r"colour: $\eta^*$", ctx.flag(np.isin(np.arange(ctx.n), idx), FLAG_CURVE))
     fig.suptitle("Void-ratio profiles", fontsize=10)
     return fig
@@ -368,9 +414,10 @@ def fig_e_max_vs_p(ctx):
                     facecolors=[col if u else "none" for u in t["used"][r]])
         if law is not None:
             ax2.axhline(float(law.e_max(pv)), color=col, lw=1, ls="-")
-    _style_axes(ax2, LABELS["p_crit"], "$e$ (runs with $\\eta \\geq 1$)", logx=True)
+    _style_axes(ax2, LABELS["p_crit"], "void ratio $e$ (runs with $\\eta \\geq 1$)", logx=True)
     # Handles of their own: a scatter's label would copy the style of its first run.
-    entries = [(_param("pressure", pv), {"ls": "", "marker": "o", "color": col})
+    face = {} if np.any(cand & t["used"]) else {"mfc": "none"}
+    entries = [(_param("pressure", pv), {"ls": "", "marker": "o", "color": col, **face})
                for pv, col in colours.items()]
     ax2.legend(handles=_handles(entries, ctx.flag(cand, FLAG_MARKER)), fontsize=7,
                title="colour: $p$; lines: law", title_fontsize=7)
@@ -383,7 +430,7 @@ def fig_e_max_vs_p(ctx):
         ax.axhline(law.e_min, color=GREY, ls="--", lw=1, label=rf"$e_{{\min}}$ = {law.e_min:.3g}")
     else:
         ctx.notes.append("e_max_vs_p: drawn without the e_max law (no fit)")
-    _style_axes(ax, LABELS["pressure"], r"$e_{\max}$", logx=True)
+    _style_axes(ax, LABELS["pressure"], r"loosest void ratio $e_{\max}$", logx=True)
     ax.legend(fontsize=8)
     fig.suptitle("Loosest packing (plateau of $e$ at high cohesion)", fontsize=10)
     return fig
@@ -415,7 +462,8 @@ def fig_force_pdf(ctx):
                 xs = np.linspace(lo, hi, 20)
                 ax.plot(xs, np.exp(pref + rate * xs), "-", lw=2.0, color=c, alpha=0.8)
     ax.plot([], [], "k-", lw=2, label=r"fitted tails $e^{\beta^- x}$, $e^{-\beta^+ x}$")
-    _style_axes(ax, r"$x = f_n/f_c$,  $f_c = \sigma_c d^2$ (tensile $< 0$)", "$P(x)$", logy=True)
+    _style_axes(ax, r"$x = f_n/f_c$,  $f_c = \sigma_c d^2$ (tensile $< 0$)",
+                "probability density $P(x)$", logy=True)
     if len(drawn := np.concatenate(drawn)):  # the data set the scale; steep tails are cut
         ax.set_ylim(drawn.min() / 5, drawn.max() * 5)
     ax.set_xlim(edges[0], edges[-1])
@@ -524,7 +572,8 @@ def make_figures(runs, analysis, out_dir, formats=("png", "pdf")) -> tuple[list[
         before = set(plt.get_fignums())
         try:
             with np.errstate(all="ignore"):
-                _tidy_log_axes(fig := draw(ctx))
+                _pad_edges(fig := draw(ctx))
+                _tidy_log_axes(fig)
                 for fmt in formats:
                     fig.savefig(out / f"{stem}.{fmt}", dpi=150)
                     files.append(out / f"{stem}.{fmt}")
