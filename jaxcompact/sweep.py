@@ -19,6 +19,7 @@ scheduler address is given) and the client alone writes the store.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import itertools
 import os
@@ -264,32 +265,35 @@ def _run_local(groups, batch, keep, progress, deadline, log) -> None:
             f"group (one per neighbour-list width; {runner.capacity} slots at the end)")
 
 
-def _dask_client(scheduler, workers):
-    """A client, the LocalCluster it started (or None) and that cluster's scratch folder."""
+def _dask_client(scheduler, workers, stack: contextlib.ExitStack):
+    """A client and, without a scheduler address, the LocalCluster it runs on; ``stack``
+    closes them and removes the cluster's scratch space."""
     from distributed import Client, LocalCluster
 
     if scheduler:
-        return Client(scheduler), None, None
+        return stack.enter_context(Client(scheduler))
+    import dask
+
     n = workers or os.cpu_count() or 1
     # Dask's default scratch space, a dask-scratch-space folder in the system temporary
-    # directory, outlives the cluster; this one goes with it.
-    scratch = tempfile.TemporaryDirectory(prefix="jaxcompact-dask-")
-    try:
-        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                               dashboard_address=None, local_directory=scratch.name,
-                               env={"XLA_FLAGS": SINGLE_THREAD_XLA, "JAX_PLATFORMS": "cpu"})
-    except BaseException:
-        scratch.cleanup()
-        raise
-    return Client(cluster), cluster, scratch
+    # directory, outlives the cluster.  The scheduler takes its folder from the config
+    # and the workers from local_directory, so both point here.
+    scratch = stack.enter_context(tempfile.TemporaryDirectory(
+        prefix="jaxcompact-dask-", ignore_cleanup_errors=True))
+    stack.enter_context(dask.config.set({"temporary-directory": scratch}))
+    cluster = stack.enter_context(LocalCluster(
+        n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+        local_directory=scratch,
+        env={"XLA_FLAGS": SINGLE_THREAD_XLA, "JAX_PLATFORMS": "cpu"}))
+    return stack.enter_context(Client(cluster))
 
 
 def _run_dask(groups, batch, keep, progress, scheduler, workers, task_size, deadline,
               log) -> None:
     from distributed import as_completed
 
-    client, cluster, scratch = _dask_client(scheduler, workers)
-    try:
+    with contextlib.ExitStack() as stack:
+        client = _dask_client(scheduler, workers, stack)
         log(f"dask: {len(client.scheduler_info()['workers'])} workers at "
             f"{client.scheduler.address}")
         tasks = [piece for group in groups for piece in _pieces(group, task_size)]
@@ -314,12 +318,6 @@ def _run_dask(groups, batch, keep, progress, scheduler, workers, task_size, dead
                 for other in futures:
                     other.cancel()
                 break
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
-        if scratch is not None:
-            scratch.cleanup()
 
 
 def describe(campaign: Campaign) -> str:
