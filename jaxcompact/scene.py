@@ -111,40 +111,6 @@ KEYS: dict[str, tuple[type | tuple[type, ...], Any, str]] = {
 }
 
 
-def _number(value: float) -> str:
-    """2e-7 rather than 2e-07 or 1.9999999999999998e-07."""
-    text = f"{value:.4g}"
-    if "e" in text:
-        mantissa, exponent = text.split("e")
-        text = f"{mantissa}e{int(exponent)}"
-    return text
-
-
-def default_text(key: str) -> str:
-    """A key's default as help text shows it: short numbers, and the rule where the default
-    is derived rather than a number of its own."""
-    default = KEYS[key][1]
-    if key == "alpha_n":
-        return f"{_number(alpha_from_restitution(math.sqrt(0.2)))}, from restitution sqrt(0.2)"
-    if key == "restitution":
-        return f"sqrt(0.2) = {_number(math.sqrt(0.2))}"
-    if key == "kinetic_pressure_mpa" and default == REFERENCE_KINETIC_PRESSURE_MPA:
-        return f"0.01/57 = {_number(default)}"
-    if isinstance(default, bool):
-        return str(default).lower()
-    if isinstance(default, float):
-        return _number(default)
-    if isinstance(default, str):
-        return f'"{default}"'
-    return repr(default)
-
-
-def key_help(key: str) -> str:
-    """A key's description with its default; a description that words its own default
-    ("...; default from restitution") gives way to :func:`default_text`."""
-    return f"{KEYS[key][2].split('; default ')[0]} (default {default_text(key)})"
-
-
 def _check_type(key: str, value: Any) -> Any:
     kind = KEYS[key][0]
     if kind is bool:
@@ -376,3 +342,47 @@ def load_scene(path: str | Path | None, overrides: dict[str, Any] | None = None)
                              "is allowed)")
     values.update(overrides or {})
     return Scene.from_dict(values)
+
+
+def _number(value: float) -> str:
+    """2e-7 rather than 2e-07 or 1.9999999999999998e-07."""
+    text = f"{value:.4g}"
+    if "e" in text:
+        mantissa, exponent = text.split("e")
+        text = f"{mantissa}e{int(exponent)}"
+    return text
+
+
+def default_text(key: str) -> str:
+    """A key's default as help text shows it: short numbers, and the rule where the default
+    is derived rather than a number of its own."""
+    default = KEYS[key][1]
+    if key == "alpha_n":
+        return f"{_number(alpha_from_restitution(math.sqrt(0.2)))}, from restitution sqrt(0.2)"
+    if key == "restitution":
+        return f"sqrt(0.2) = {_number(math.sqrt(0.2))}"
+    if key == "kinetic_pressure_mpa" and default == REFERENCE_KINETIC_PRESSURE_MPA:
+        return f"0.01/57 = {_number(default)}"
+    if default is None:
+        return "unset"
+    if isinstance(default, bool):
+        return str(default).lower()
+    if isinstance(default, float):
+        return _number(default)
+    if isinstance(default, str):
+        return f'"{default}"'
+    return repr(default)
+
+
+#: Keys whose help shows :func:`default_text` in place of the description's own wording.
+_RENDERED_DEFAULTS = ("alpha_n", "restitution", "kinetic_pressure_mpa")
+
+
+def key_help(key: str) -> str:
+    """A key's description with its default.  A description that words its own default
+    ("...; default: friction") keeps it, unless the default has a rendering of its own."""
+    desc = KEYS[key][2]
+    head, sep, _ = desc.partition("; default")
+    if sep and key not in _RENDERED_DEFAULTS:
+        return desc
+    return f"{head} (default {default_text(key)})"
