@@ -83,7 +83,7 @@ def cmd_sweep(args) -> int:
     from .sweep import describe, load_sweep
 
     campaign = load_sweep(args.sweep, _overrides(args.set))
-    out = _out_file(args.out)
+    out = _out_file(args.out, "campaign.h5")
     if args.batch < 1:
         raise InputError("--batch", f"must be >= 1, got {args.batch}")
     if args.time_limit is not None and args.time_limit <= 0:
