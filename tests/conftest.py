@@ -2,12 +2,35 @@
 
 from __future__ import annotations
 
+import os
+import shutil
+import tempfile
+
 import numpy as np
 import pytest
 
 from jaxcompact.scene import Scene
 
 SIGMA_E = 1.0e4  # MPa; reduced force f = sigma / SIGMA_E
+
+_XLA_CACHE = None
+
+
+def pytest_configure(config):
+    """One persistent XLA compilation cache for the session, in a temporary folder removed
+    at the end.  The environment variable reaches the subprocesses the tests start (a
+    sweep that is killed and resumed, the CLI), so a shape compiled once is not compiled
+    again in each of them.  Set before JAX is imported, which reads it then."""
+    global _XLA_CACHE
+    if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+        _XLA_CACHE = tempfile.mkdtemp(prefix="jaxcompact-tests-xla-")
+        os.environ["JAX_COMPILATION_CACHE_DIR"] = _XLA_CACHE
+
+
+def pytest_unconfigure(config):
+    if _XLA_CACHE is not None:
+        os.environ.pop("JAX_COMPILATION_CACHE_DIR", None)
+        shutil.rmtree(_XLA_CACHE, ignore_errors=True)
 
 
 def scene_for(n: int, **keys) -> Scene:
