@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from jaxcompact import analytic
-from jaxcompact.scene import Scene, SceneError
+from jaxcompact.scene import InputError, Scene
 
 from .conftest import make_compaction
 
@@ -164,8 +164,9 @@ def test_cli_sensitivity_writes_the_json_keys(tmp_path):
 def test_sigma_c_zero_has_no_log_derivative():
     from jaxcompact.sensitivity import sensitivity
 
-    with pytest.raises(SceneError):
+    with pytest.raises(InputError) as err:
         sensitivity(Scene.from_dict({"n_particles": 4, "sigma_c_mpa": 0.0}), ["sigma_c"], 5)
+    assert str(err.value) == "--wrt: sigma_c = 0 has no logarithm (adhesion is switched off)"
 
 
 def test_ensemble_slope_is_the_mean_of_paired_differences():
