@@ -15,6 +15,7 @@ refilled batch and (b) as plain batches of B that each wait for their slowest me
 from __future__ import annotations
 
 import argparse
+import contextlib
 import time
 
 import numpy as np
@@ -85,8 +86,8 @@ def dask_table(args) -> None:
 
     width = args.dask_batch
     count = max(4, width) * args.dask_workers
-    client, cluster = _dask_client(None, args.dask_workers)
-    try:
+    with contextlib.ExitStack() as stack:
+        client = _dask_client(None, args.dask_workers, stack)
         warm = client.map(run_batch, [scenes(width, args.n, 10, args.dtype, offset=30_000 + k)
                                       for k in range(args.dask_workers)],
                           [width] * args.dask_workers, pure=False)
@@ -97,9 +98,6 @@ def dask_table(args) -> None:
         results = client.gather(client.map(run_batch, pieces, [width] * args.dask_workers,
                                            pure=False))
         elapsed = time.perf_counter() - started
-    finally:
-        client.close()
-        cluster.close()
     steps = sum(r.scalars["steps"] for piece in results for r in piece)
     print(f"\ndask LocalCluster, {args.dask_workers} one-thread workers, B = {width}: {count} runs "
           f"in {elapsed:.1f} s = {3600 * count / elapsed:.0f} runs/h, "
