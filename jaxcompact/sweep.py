@@ -19,17 +19,19 @@ scheduler address is given) and the client alone writes the store.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import itertools
 import os
 import sys
+import tempfile
 import time
 import tomllib
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from .scene import KEYS, Scene, SceneError
+from .scene import KEYS, InputError, Scene, SceneError, suggest, unknown_key
 
 #: XLA settings for one-thread workers: small systems run faster one per core than split
 #: over two (measured in the throughput benchmark), so a CPU cluster runs one per core.
@@ -46,30 +48,34 @@ class Campaign:
 def load_sweep(path: str | Path, overrides: dict[str, Any] | None = None) -> Campaign:
     """Read and validate a sweep file; every scene is checked before anything runs."""
     path = Path(path)
+    source = f"sweep file {path}"
     try:
         text = path.read_text()
         data = tomllib.loads(text)
     except FileNotFoundError:
-        raise SceneError("path", f"sweep file {path} does not exist") from None
+        raise InputError(source, "does not exist") from None
+    except IsADirectoryError:
+        raise InputError(source, "is a directory, not a TOML file") from None
     except tomllib.TOMLDecodeError as err:
-        raise SceneError("path", f"{path} is not valid TOML: {err}") from None
-    extra = sorted(set(data) - {"scene", "grid", "point"})
+        raise InputError(source, f"not valid TOML: {err}") from None
+    tables = ("scene", "grid", "point")
+    extra = sorted(set(data) - set(tables))
     if extra:
-        raise SceneError(extra[0], "unknown table in a sweep file (allowed: [scene], [grid], "
-                                   "[[point]])")
+        raise InputError(source, f"unknown table [{extra[0]}]{suggest(extra[0], tables)} "
+                                 "(allowed: [scene], [grid], [[point]])")
     base = dict(data.get("scene", {}))
     grid = dict(data.get("grid", {}))
     replicas = grid.pop("replicas", 1)
     if isinstance(replicas, bool) or not isinstance(replicas, int) or replicas < 1:
-        raise SceneError("replicas", f"must be an integer >= 1, got {replicas!r}")
+        raise InputError(source, f"[grid] replicas must be an integer >= 1, got {replicas!r}")
     for key, values in grid.items():
         if key not in KEYS:
-            raise SceneError(key, f"unknown key in [grid]; known keys are {', '.join(KEYS)}")
+            raise unknown_key(key, " in [grid]")
         if not isinstance(values, list) or not values:
             raise SceneError(key, f"[grid] values must be a non-empty list, got {values!r}")
     points = data.get("point", [])
     if not isinstance(points, list) or not all(isinstance(p, dict) for p in points):
-        raise SceneError("point", "[[point]] must be an array of tables")
+        raise InputError(source, "[[point]] must be an array of tables")
     combos: list[dict[str, Any]] = []
     if grid:
         keys = list(grid)
@@ -91,8 +97,9 @@ def load_sweep(path: str | Path, overrides: dict[str, Any] | None = None) -> Cam
             try:
                 scene = Scene.from_dict(values)
             except SceneError as err:
-                where = ", ".join(f"{k} = {v!r}" for k, v in combo.items())
-                raise SceneError(err.key, f"{err} (campaign point {number}: {where})") from None
+                where = ", ".join(f"{k} = {v!r}" for k, v in combo.items()) or "[scene]"
+                raise SceneError(err.key, f"{err.message} (campaign point {number}: {where})") \
+                    from None
             rid = run_id(scene)
             if rid not in seen:
                 seen.add(rid)
@@ -189,11 +196,11 @@ def run_campaign(campaign: Campaign, out: str | Path, batch: int = 16,
 
     log = log or (lambda msg: print(msg, file=sys.stderr))
     if batch < 1:
-        raise SceneError("--batch", f"must be >= 1, got {batch}")
+        raise InputError("--batch", f"must be >= 1, got {batch}")
     if executor not in ("local", "dask"):
-        raise SceneError("--executor", f'must be "local" or "dask", got {executor!r}')
+        raise InputError("--executor", f'must be "local" or "dask", got {executor!r}')
     if order not in ("spread", "file"):
-        raise SceneError("--order", f'must be "spread" or "file", got {order!r}')
+        raise InputError("--order", f'must be "spread" or "file", got {order!r}')
     attrs = {"campaign": campaign.name, "campaign_toml": campaign.text}
     store = CampaignStore(out, attrs, with_configuration=with_configuration)
     try:
@@ -258,24 +265,35 @@ def _run_local(groups, batch, keep, progress, deadline, log) -> None:
             f"group (one per neighbour-list width; {runner.capacity} slots at the end)")
 
 
-def _dask_client(scheduler, workers):
+def _dask_client(scheduler, workers, stack: contextlib.ExitStack):
+    """A client and, without a scheduler address, the LocalCluster it runs on; ``stack``
+    closes them and removes the cluster's scratch space."""
     from distributed import Client, LocalCluster
 
     if scheduler:
-        return Client(scheduler), None
+        return stack.enter_context(Client(scheduler))
+    import dask
+
     n = workers or os.cpu_count() or 1
-    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                           dashboard_address=None,
-                           env={"XLA_FLAGS": SINGLE_THREAD_XLA, "JAX_PLATFORMS": "cpu"})
-    return Client(cluster), cluster
+    # Dask's default scratch space, a dask-scratch-space folder in the system temporary
+    # directory, outlives the cluster.  The scheduler takes its folder from the config
+    # and the workers from local_directory, so both point here.
+    scratch = stack.enter_context(tempfile.TemporaryDirectory(
+        prefix="jaxcompact-dask-", ignore_cleanup_errors=True))
+    stack.enter_context(dask.config.set({"temporary-directory": scratch}))
+    cluster = stack.enter_context(LocalCluster(
+        n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+        local_directory=scratch,
+        env={"XLA_FLAGS": SINGLE_THREAD_XLA, "JAX_PLATFORMS": "cpu"}))
+    return stack.enter_context(Client(cluster))
 
 
 def _run_dask(groups, batch, keep, progress, scheduler, workers, task_size, deadline,
               log) -> None:
     from distributed import as_completed
 
-    client, cluster = _dask_client(scheduler, workers)
-    try:
+    with contextlib.ExitStack() as stack:
+        client = _dask_client(scheduler, workers, stack)
         log(f"dask: {len(client.scheduler_info()['workers'])} workers at "
             f"{client.scheduler.address}")
         tasks = [piece for group in groups for piece in _pieces(group, task_size)]
@@ -300,10 +318,6 @@ def _run_dask(groups, batch, keep, progress, scheduler, workers, task_size, dead
                 for other in futures:
                     other.cancel()
                 break
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
 
 
 def describe(campaign: Campaign) -> str:

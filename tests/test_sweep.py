@@ -220,10 +220,18 @@ def test_killed_sweep_resumes_without_loss_or_duplicates(tmp_path):
     assert again.returncode == 0 and "6 of 6 runs already stored" in again.stderr
 
 
-def test_dask_executor_stores_what_local_stores(tmp_path):
+def test_dask_executor_stores_what_local_stores(tmp_path, monkeypatch):
     pytest.importorskip("distributed")
+    import tempfile
+
     from jaxcompact.store import read_runs
     from jaxcompact.sweep import load_sweep, run_campaign
+
+    # Dask's default scratch folder would land in the system temporary directory, here
+    # this folder, and stay after the sweep.
+    system_tmp = tmp_path / "system_tmp"
+    system_tmp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(system_tmp))
 
     sweep = tmp_path / "dask.toml"
     sweep.write_text(SWEEP.format(steps=500).replace("[0.05, 1.0, 10.0]", "[0.05, 10.0]")
@@ -233,6 +241,7 @@ def test_dask_executor_stores_what_local_stores(tmp_path):
     run_campaign(campaign, tmp_path / "local.h5", batch=2, log=quiet)
     run_campaign(campaign, tmp_path / "dask.h5", batch=2, executor="dask", workers=1,
                  log=quiet)
+    assert list(system_tmp.iterdir()) == []
     local, dask = read_runs(tmp_path / "local.h5"), read_runs(tmp_path / "dask.h5")
     assert sorted(local) == sorted(dask) and len(local) == 2
     for rid in local:
@@ -243,6 +252,28 @@ def test_dask_executor_stores_what_local_stores(tmp_path):
                                    rtol=0, atol=1e-10)
         np.testing.assert_allclose(b["profile"]["void_ratio"], a["profile"]["void_ratio"],
                                    rtol=0, atol=1e-9)
+
+
+def test_sweep_says_when_no_run_converged(tmp_path, capsys):
+    from jaxcompact.cli import main
+    from jaxcompact.store import read_runs
+
+    # The dask test's local campaign (same shape, so no new compilation): 500 steps are
+    # too few for the stop rule at any point.
+    sweep = tmp_path / "short.toml"
+    sweep.write_text(SWEEP.format(steps=500).replace("[0.05, 1.0, 10.0]", "[0.05, 10.0]")
+                     .replace("[0.1, 1.0]", "[0.5]"))
+    out = tmp_path / "short.h5"
+    assert main(["sweep", str(sweep), "--out", str(out), "--batch", "2"]) == 0
+    captured = capsys.readouterr()
+    assert [r["attrs"]["stop_reason"] for r in read_runs(out).values()] == ["max_steps"] * 2
+    assert "2 done (0 of 2 converged), 0 failed, 0 pending of 2 runs" in captured.out
+    warning = [line for line in captured.err.splitlines() if line.startswith("warning:")]
+    assert warning == [
+        "warning: none of 2 done runs converged (2 hit max_steps before their stop rule). "
+        "'fit' and 'figures' leave them out of the fits unless given "
+        "--include-unconverged; to let them finish, raise max_steps (--set max_steps=...) "
+        "and write to a new --out"]
 
 
 def test_batch_axis_is_split_over_two_devices(tmp_path, runs):
@@ -300,14 +331,15 @@ def test_sweep_file_expands_grid_replicas_and_points(tmp_path):
     assert all(s.max_steps == 10 and s.n_particles == 40 for s in campaign.scenes)
 
 
-@pytest.mark.parametrize("text, key", [
-    ("[grid]\nsigma_c_mpa = 1.0\n", "sigma_c_mpa"),
-    ("[grid]\nsigma_cc = [1.0]\n", "sigma_cc"),
-    ("[grid]\nreplicas = 0\n", "replicas"),
-    ("[grid]\npressure_mpa = [0.1, -1.0]\n", "pressure_mpa"),
-    ("[runs]\nx = 1\n", "runs"),
+@pytest.mark.parametrize("text, key, message", [
+    ("[grid]\nsigma_c_mpa = 1.0\n", "sigma_c_mpa",
+     "[grid] values must be a non-empty list, got 1.0"),
+    ("[grid]\nsigma_cc = [1.0]\n", "sigma_cc", "unknown key in [grid] (did you mean "
+                                               "'sigma_c_mpa'?)"),
+    ("[grid]\npressure_mpa = [0.1, -1.0]\n", "pressure_mpa",
+     "must be > 0, got -1.0 (campaign point 1: pressure_mpa = -1.0)"),
 ])
-def test_bad_sweep_files_name_the_key(tmp_path, text, key):
+def test_bad_sweep_files_name_the_key(tmp_path, text, key, message):
     from jaxcompact.sweep import load_sweep
 
     path = tmp_path / "bad.toml"
@@ -315,6 +347,25 @@ def test_bad_sweep_files_name_the_key(tmp_path, text, key):
     with pytest.raises(SceneError) as err:
         load_sweep(path)
     assert err.value.key == key
+    assert str(err.value) == f"scene key '{key}': {message}"
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[grid]\nreplicas = 0\n", "[grid] replicas must be an integer >= 1, got 0"),
+    ("[scenes]\nx = 1\n", "unknown table [scenes] (did you mean 'scene'?) (allowed: "
+                           "[scene], [grid], [[point]])"),
+    ("[scene\n", "not valid TOML: "),
+])
+def test_bad_sweep_files_name_the_file(tmp_path, text, message):
+    from jaxcompact.scene import InputError
+    from jaxcompact.sweep import load_sweep
+
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(InputError) as err:
+        load_sweep(path)
+    assert err.value.source == f"sweep file {path}"
+    assert str(err.value).startswith(f"sweep file {path}: {message}")
 
 
 def test_cli_sweep_rejects_bad_input_without_writing(tmp_path):
