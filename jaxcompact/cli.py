@@ -177,11 +177,16 @@ def _analyse(args):
         raise SceneError("--bootstrap", f"must be >= 20, got {args.bootstrap}")
     if not args.p_ref > 0:
         raise SceneError("--p-ref", f"must be a positive pressure in MPa, got {args.p_ref}")
+    if not 0 < args.level < 1:
+        raise SceneError("--level", f"must be in (0, 1), got {args.level}")
+    if args.gamma is not None and not math.isfinite(args.gamma):
+        raise SceneError("--gamma", f"must be a finite number, got {args.gamma}")
     runs = read_runs(args.file)
     if not runs:
         raise ValueError(f"{args.file} holds no runs")
     return runs, analyse(runs, p_ref_mpa=args.p_ref, include_unconverged=args.include_unconverged,
-                         bootstrap=args.bootstrap)
+                         bootstrap=args.bootstrap, level=args.level, measure=args.measure,
+                         gamma=args.gamma)
 
 
 def _finite(value):
@@ -195,8 +200,30 @@ def _finite(value):
     return value
 
 
+def _num(value) -> str:
+    return "undefined" if value is None else f"{value:.4g}"
+
+
 def _ci(entry) -> str:
-    return f"{entry['value']:.4g}  [{entry['ci_low']:.4g}, {entry['ci_high']:.4g}]"
+    return f"{_num(entry['value'])}  [{_num(entry['ci_low'])}, {_num(entry['ci_high'])}]"
+
+
+def _fit_summary(analysis) -> list[str]:
+    """What was left out, first: counts by flag, the outliers, and a hint when the
+    convergence flag is what empties the fit."""
+    out = analysis.to_json()
+    counts = out["flag_counts"]
+    lines = [f"{out['n_runs']} runs, {out['n_used']} used in the fits; flagged: "
+             + (", ".join(f"{k} {v}" for k, v in counts.items()) or "none")
+             + " (a run can carry several flags)"]
+    for entry in out["outliers"]:
+        lines.append(f"  outlier {entry['run_id']}: e residual {entry['residual_e']:+.4f} "
+                     f"({entry['z']:+.1f} robust sd)")
+    unconverged = counts.get("not_converged", 0)
+    if unconverged and (unconverged >= out["n_runs"] / 2 or out["master_curve"] is None):
+        lines.append(f"  {unconverged} of {out['n_runs']} runs are excluded as not converged; "
+                     "--include-unconverged uses them")
+    return lines
 
 
 def cmd_fit(args) -> int:
@@ -205,29 +232,44 @@ def cmd_fit(args) -> int:
     _, analysis = _analyse(args)
     out = _finite(analysis.to_json())
     level = f"{100 * analysis.settings['level']:g} %"
-    print(f"{out['n_runs']} runs, {out['n_used']} used in the fits; flagged: "
-          + (", ".join(f"{k} {v}" for k, v in out["flag_counts"].items()) or "none"))
-    if analysis.e_min is not None:
-        e = analysis.e_min
-        print(f"e_min       {e['value']:.4g}  [{e['ci_low']:.4g}, {e['ci_high']:.4g}]  "
-              f"({e['n']} runs with eta* <= {e['eta_star_max']:.3g})")
-    if analysis.e_max_fit is not None:
-        law = analysis.to_json()["e_max_law"]
+    for line in _fit_summary(analysis):
+        print(line)
+    gamma = out["collapse_exponent"]
+    if gamma is not None:
+        how = "fixed" if gamma["fixed"] else f"{level} bootstrap CI"
+        print(f"collapse exponent gamma of e in eta (p/sigma_e)^gamma ({how}; 0 is eta, "
+              f"1/2 is eta*): {_ci(gamma)}")
+    for key, name in (("Z_plus", "Z+"), ("Z_minus", "Z-")):
+        if (entry := out[f"collapse_exponent_{key}"]) is not None:
+            extra = f", {len(entry['outliers'])} outlier(s) left out" if entry["outliers"] else ""
+            print(f"collapse exponent of {name:<3s} {_ci(entry)}  ({entry['n_points']} runs"
+                  f"{extra})")
+    if (e := out["e_min"]) is not None:
+        print(f"e_min       {_ci(e)}  (pinned by {e['n']} runs with fitted e_r < "
+              f"{analysis.settings['plateau_e_r']:g})")
+    if (law := out["e_max_law"]) is not None:
         print(f"e_max law   p_ref = {law['p_ref_mpa']:g} MPa   delta_e = {_ci(law['delta_e'])}"
               f"   C = {_ci(law['C'])}")
-    if analysis.master is not None:
-        m = analysis.master.to_json()
-        print(f"master curve ({m['n_points']} runs, R^2 in ln s = {m['r2_log_s']:.3f}, "
-              f"{level} bootstrap CIs)")
+    if (m := out["master_curve"]) is not None:
+        print(f"master curve, joint fit in e ({m['n_points']} runs, rms residual in e = "
+              f"{m['rms_e']:.4f}, R^2 in e = {m['r2_e']:.3f}, {level} bootstrap CIs; "
+              "x = eta (p/sigma_e)^gamma)")
         if "single_power_law" in m:
             law = m["single_power_law"]
-            print(f"  the two laws merged: s = 1/(c eta*^alpha), alpha = {law['exponent']:.4g}, "
+            print(f"  the two laws merged: s = 1/(c x^alpha), alpha = {law['exponent']:.4g}, "
                   f"c = {law['amplitude']:.4g}")
         else:
             for key in ("A", "alpha", "beta", "eta_star_m", "s_m"):
                 print(f"  {key:<11s} {_ci(m[key])}")
-    for name, entry in analysis.collapse.items():
-        print(f"collapse    {name:<42s} {entry['value']:.3f}  (n = {entry['n']})")
+    undefined = []
+    for name, entry in out["collapse"].items():
+        if entry["value"] is None:
+            undefined.append(name)
+        else:
+            print(f"collapse    {name:<42s} {entry['value']:.3f}  (n = {entry['n']})")
+    if undefined:
+        print(f"collapse    {len(undefined)} metric(s) undefined (fewer than 4 usable runs or "
+              f"no spread): {', '.join(undefined)}")
     for note in analysis.notes:
         print(f"note: {note}")
     if args.json:
@@ -348,14 +390,17 @@ def build_parser() -> argparse.ArgumentParser:
     _add_set(sens, "override a scene key (TOML literal), may repeat")
     sens.set_defaults(func=cmd_sensitivity)
     for name, text, func in (
-            ("fit", "fit e_min, the e_max law and the master curve; collapse metrics",
+            ("fit", "fit the joint model of e (e_min, the e_max law, the master curve and "
+                    "the collapse exponent), the collapse exponents of Z+ and Z-; collapse "
+                    "metrics",
              cmd_fit),
             ("figures", "draw the reference study's figures from a campaign file",
              cmd_figures)):
-        cmd = sub.add_parser(name, help=text, description=text + " (SPEC 6; flagged runs "
-                             "are shown, never used in fits: failed, not converged, "
-                             "sigma_c/sigma_e > 0.05, e_r outside (0, 1)). Exit code 2: bad "
-                             "input.")
+        cmd = sub.add_parser(name, help=text, description=text + " (SPEC 6: one joint "
+                             "model of e in all usable runs, bootstrap CIs over runs; flagged "
+                             "runs are shown, never used in fits: failed, not converged, "
+                             "sigma_c/sigma_e > 0.05, outliers of the joint fit). Exit code 2: "
+                             "bad input.")
         cmd.add_argument("file", help="campaign (or run) HDF5 file")
         cmd.add_argument("--p-ref", type=float, default=0.01, metavar="MPA",
                          help="reference pressure p_Delta of the e_max law (default 0.01 MPa; "
@@ -364,11 +409,21 @@ def build_parser() -> argparse.ArgumentParser:
                          help="use runs that hit max_steps before their stop rule")
         cmd.add_argument("--bootstrap", type=int, default=400,
                          help="bootstrap resamples for the confidence intervals (default 400)")
+        cmd.add_argument("--level", type=float, default=0.9,
+                         help="confidence level of the bootstrap intervals (default 0.9)")
+        cmd.add_argument("--measure", choices=("box", "bulk"), default="box",
+                         help="box (default): the whole-box scalars (void_ratio, Z, ...); "
+                              "bulk: those of the box's interior (run attributes bulk_void_ratio, "
+                              "bulk_Z, ...)")
+        cmd.add_argument("--gamma", type=float, default=None, metavar="G",
+                         help="fix the collapse exponent of e in eta (p/sigma_e)^G (0.5: "
+                              "SPEC's eta* form; default: fitted)")
         cmd.set_defaults(func=func)
         if name == "fit":
             cmd.add_argument("--json", default=None, metavar="FIT.json",
-                             help="write the fit (keys e_min, e_max_law, master_curve, "
-                                  "collapse, ...)")
+                             help="write the fit (keys collapse_exponent, "
+                                  "collapse_exponent_Z_plus, collapse_exponent_Z_minus, e_min, "
+                                  "e_max_law, master_curve, outliers, collapse, ...)")
         else:
             cmd.add_argument("--out", required=True, metavar="DIR", help="output folder")
             cmd.add_argument("--formats", default="png,pdf",

@@ -21,10 +21,11 @@ LABELS = {
     "a14_eta_star": r"$\alpha_n^{1/4}\,\eta^*$", "am14_eta_star": r"$\alpha_n^{-1/4}\,\eta^*$",
     "e_r": r"$e_r = (e - e_{\min})/(e_{\max} - e_{\min})$",
     "phi_r": r"$\phi_r = (\phi - \phi_{\min})/(\phi_{\max} - \phi_{\min})$",
-    "s": "$s = (1 - e_r)/e_r$", "sigma_c": r"$\sigma_c$ [MPa]", "pressure": "$p$ [MPa]",
+    "s": "$s = (1 - e_r)/e_r$", "x": r"$x = \eta\,(p/\sigma_e)^{\gamma}$ (fitted $\gamma$)",
+    "sigma_c": r"$\sigma_c$ [MPa]", "pressure": "$p$ [MPa]",
     "sigma_e": r"$\sigma_e$ [MPa]", "p_crit": r"$p_c = \sigma_c^2/\sigma_e$ [MPa]",
 }
-LOG = {"eta", "eta_star", "a_eta_star", "a14_eta_star", "am14_eta_star", "sigma_c",
+LOG = {"eta", "eta_star", "x", "a_eta_star", "a14_eta_star", "am14_eta_star", "sigma_c",
        "pressure", "sigma_e", "s", "p_crit"}
 PARAMS = {"sigma_c": (r"\sigma_c", " MPa"), "pressure": ("p", " MPa"),
           "sigma_e": (r"\sigma_e", " MPa"), "alpha_n": (r"\alpha_n", ""),
@@ -116,7 +117,7 @@ class _Ctx:
             raise _Skip("the analysis has no run table")
         t = {k: np.asarray(v) for k, v in table.items()}
         self.n = n = len(t["run_id"])
-        for key in ("e_r", "s", "phi_r"):
+        for key in ("e_r", "s", "phi_r", "x"):
             t.setdefault(key, np.full(n, math.nan))
         t.setdefault("flags", np.full(n, "", dtype=object))
         t["used"] = np.asarray(t.get("used", t["flags"] == ""), bool)
@@ -232,18 +233,33 @@ def _sel_damping(ctx):
 
 
 def _master(ctx, axes, stem):
-    """The fitted master curve over the first panel: e_r (stem e_r_vs_eta_star) or s with
-    its two power laws and the crossover (where the laws have not merged into one)."""
+    """The joint fit's master curve over the first panel.  Against the fitted collapse
+    variable x (stems *_vs_x) it is one curve: e_r (with phi_r per pressure on the second
+    panel), or s with its two power laws and the crossover (where the laws have not merged).
+    Against eta* it is one curve only when gamma = 1/2, so it is drawn at the campaign's
+    lowest and highest p/sigma_e: the gap between the two is what gamma != 1/2 means."""
     if (m := getattr(ctx.an, "master", None)) is None:
         return ctx.notes.append(f"{stem}: drawn without the master curve (no fit)")
     v, ax = {**m.values, **m.curve()}, axes[0]
     (lo, hi), (ylo, yhi) = ax.get_xlim(), ax.get_ylim()
-    x = np.geomspace(lo, hi, 200)
-    if stem == "e_r_vs_eta_star":
-        from jaxcompact.scaling import master_curve_e_r
+    grid = np.geomspace(lo, hi, 200)
+    from jaxcompact.scaling import master_curve_e_r
 
-        e_r = master_curve_e_r(v, x)
-        ax.plot(x, e_r, "k-", lw=1.2, label="master curve")
+    gamma = v.get("gamma", 0.5)
+    if stem.endswith("_vs_eta_star"):
+        t = ctx.t
+        ratio = (t["pressure"] / t["sigma_e"])[ctx.main]
+        ends = np.unique([np.nanmin(ratio), np.nanmax(ratio)])
+        for r, ls in zip(ends, ("-", "--"), strict=False):
+            e_r = master_curve_e_r(v, grid * r ** (gamma - 0.5))  # x = eta* (p/sigma_e)^(g-1/2)
+            y = e_r if stem == "e_r_vs_eta_star" else (1 - e_r) / e_r
+            ax.plot(grid, y, "k", ls=ls, lw=1.1, label=(
+                rf"joint fit, $\gamma = {gamma:.3g}$, $p/\sigma_e = {_g(r)}$"))
+        if stem == "s_vs_eta_star":
+            ax.set_ylim(ylo, yhi)
+    elif stem == "e_r_vs_x":
+        e_r = master_curve_e_r(v, grid)
+        ax.plot(grid, e_r, "k-", lw=1.2, label=rf"joint fit, $\gamma = {gamma:.3g}$")
         if len(axes) > 1 and (law := getattr(ctx.an, "e_max_fit", None)) is not None:
             # phi_r of the same curve depends on p through e_max(p): one line per pressure.
             e_min = law.e_min
@@ -252,27 +268,26 @@ def _master(ctx, axes, stem):
                 e_max = float(law.e_max(p))
                 phi = 1 / (1 + e_min + e_r * (e_max - e_min))
                 lo_phi, hi_phi = 1 / (1 + e_max), 1 / (1 + e_min)
-                axes[1].plot(x, (phi - lo_phi) / (hi_phi - lo_phi), "-", color=c, lw=0.9)
+                axes[1].plot(grid, (phi - lo_phi) / (hi_phi - lo_phi), "-", color=c, lw=0.9)
             axes[1].set_xlim(lo, hi)
-            axes[1].plot([], [], "k-", lw=0.9, label="master curve at each $p$")
+            axes[1].plot([], [], "k-", lw=0.9, label="joint fit at each $p$")
             axes[1].legend(fontsize=7, loc="best")
     elif m.merged:  # one law: splitting it into two would draw an arbitrary split
-        ax.plot(x, 1 / (v["a"] * x ** v["alpha"]), "k-", lw=1.2, label=(
-            rf"$s = 1/(c\,\eta^{{*\alpha}})$, $c = {_g(v['a'])}$, $\alpha = {v['alpha']:.3g}$ "
-            rf"($R^2$ = {m.r2:.3f})"))
+        ax.plot(grid, 1 / (v["a"] * grid ** v["alpha"]), "k-", lw=1.2, label=(
+            rf"$s = 1/(c\,x^{{\alpha}})$, $c = {_g(v['a'])}$, $\alpha = {v['alpha']:.3g}$"))
         ax.set_ylim(ylo, yhi)
         ax.plot([], [], " ", label="no crossover: the two laws merged")
     else:
-        a_law, b_law = v["a"] * x ** v["alpha"], v["b"] * x ** v["beta"]
-        ax.plot(x, 1 / (a_law + b_law), "k-", lw=1.2, label=rf"$1/s = a\,\eta^{{*\alpha}} + "
-                rf"b\,\eta^{{*\beta}}$ ($R^2$ = {m.r2:.3f})")
-        ax.plot(x, 1 / a_law, "k--", lw=0.8,
-                label=rf"$s = 1/(a\,\eta^{{*\alpha}})$, $\alpha = {v['alpha']:.3g}$")
-        ax.plot(x, 1 / b_law, "k:", lw=1.0,
-                label=rf"$s = 1/(b\,\eta^{{*\beta}})$, $\beta = {v['beta']:.3g}$")
+        a_law, b_law = v["a"] * grid ** v["alpha"], v["b"] * grid ** v["beta"]
+        ax.plot(grid, 1 / (a_law + b_law), "k-", lw=1.2, label=(
+            rf"joint fit $1/s = a\,x^{{\alpha}} + b\,x^{{\beta}}$, $\gamma = {gamma:.3g}$"))
+        ax.plot(grid, 1 / a_law, "k--", lw=0.8,
+                label=rf"$s = 1/(a\,x^{{\alpha}})$, $\alpha = {v['alpha']:.3g}$")
+        ax.plot(grid, 1 / b_law, "k:", lw=1.0,
+                label=rf"$s = 1/(b\,x^{{\beta}})$, $\beta = {v['beta']:.3g}$")
         # derived() gives a finite crossover whenever the laws have not merged.
         ax.plot([v["eta_star_m"]], [v["s_m"]], "r*", ms=12, zorder=4, label=(
-            rf"crossover $(\eta^*_m, s_m) = ({_g(v['eta_star_m'])}, {_g(v['s_m'])})$"))
+            rf"crossover $(x_m, s_m) = ({_g(v['eta_star_m'])}, {_g(v['s_m'])})$"))
         ax.set_ylim(min(ylo, v["s_m"] / 2), max(yhi, v["s_m"] * 2))
     ax.set_xlim(lo, hi)
     ax.legend(fontsize=7, loc="best")
@@ -353,14 +368,16 @@ def fig_profiles(ctx):
 def fig_e_max_vs_p(ctx):
     pts, law = getattr(ctx.an, "e_max_points", None), getattr(ctx.an, "e_max_fit", None)
     if not pts or not len(pts.get("pressure", ())):
-        raise _Skip("no e_max plateau estimates (too few plateau runs per pressure)")
-    p, e, err = (np.asarray(pts[k], float) for k in ("pressure", "e_max", "error"))
+        raise _Skip("no e_max law (the joint model was not fitted)")
+    p, e, lo, hi = (np.asarray(pts[k], float) for k in ("pressure", "e_max", "ci_low", "ci_high"))
     fig, (ax, ax2) = ctx.figure(1, 2, w=5.0, extra=0.4)
-    ax.errorbar(p, e, yerr=np.nan_to_num(err), fmt="o", capsize=3, label=r"plateau $e_{\max}$")
-    # The plateau candidates against p_crit: with e_max set by p alone, each pressure's
-    # points lie on its own horizontal line whatever sigma_c^2/sigma_e is.
+    level = getattr(ctx.an, "settings", {}).get("level", 0.9)
+    ax.errorbar(p, e, yerr=np.nan_to_num([e - lo, hi - e]), fmt="o", capsize=3,
+                label=rf"joint fit $e_{{\max}}(p)$, {100 * level:g} % interval")
+    # The runs at eta >= 1 against p_crit: with e_max set by p alone, each pressure's
+    # high-cohesion points approach its own horizontal line whatever sigma_c^2/sigma_e is.
     t = ctx.t
-    cand = ctx.main & (t["eta"] >= getattr(ctx.an, "settings", {}).get("plateau_min_eta", 1.0))
+    cand = ctx.main & (t["eta"] >= 1.0)
     colours = _palette(ctx.plt, _levels(t["pressure"][cand]))
     for pv, col in colours.items():
         r = cand & (t["pressure"] == pv)
@@ -485,6 +502,11 @@ FIGURES = [  # (file stem, drawing function)
         functools.partial(_master, stem="e_r_vs_eta_star"))),
     ("s_vs_eta_star", _scatters("Master curve", P, SE, _sel_main, "eta_star:s",
                                 functools.partial(_master, stem="s_vs_eta_star"))),
+    ("e_r_vs_x", _scatters(
+        "Reduced void ratio and packing fraction", P, SE, _sel_main, "x:e_r x:phi_r",
+        functools.partial(_master, stem="e_r_vs_x"))),
+    ("s_vs_x", _scatters("Master curve", P, SE, _sel_main, "x:s",
+                         functools.partial(_master, stem="s_vs_x"))),
     ("damping_collapse", _scatters("Damping collapse", "alpha_n", "sigma_c", _sel_damping,
                                    "eta_star:void_ratio a_eta_star:void_ratio "
                                    "a14_eta_star:void_ratio am14_eta_star:void_ratio")),

@@ -1,26 +1,52 @@
-"""Scaling analysis (SPEC 6): the e_max(p) law and the two-power-law master curve, fitted
-with optax, with bootstrap confidence intervals.
+"""Scaling analysis (SPEC 6): one joint model of the void ratio e, fitted with optax to all
+usable runs at once, with a bootstrap over runs for the confidence intervals, and the
+collapse exponent gamma of e, Z+ and Z-.
 
-Master curve.  With e_r = (e - e_min)/(e_max - e_min) and s = (1 - e_r)/e_r,
+Joint model.  For a run at (sigma_c, p, sigma_e),
 
-    1/s = a eta*^alpha + b eta*^beta        (a, b > 0, beta > alpha)
+    e = e_min + (e_max(p) - e_min) e_r(x),      x = eta (p/sigma_e)^gamma,
+    e_max(p) - e_min = Delta_e / (1 + C Delta_e ln(p/p_Delta)),
+    e_r = u/(1 + u),   u = 1/s = a x^alpha + b x^beta     (a, b > 0, beta > alpha).
 
-which is SPEC's s = 1 / [A x^alpha + (1/s_m - A) x^beta], x = eta*/eta*_m, with
-a = A eta*_m^-alpha and b = (1/s_m - A) eta*_m^-beta.  Only (a, b, alpha, beta) are
-identifiable; the crossover is pinned where the two power laws contribute equally,
-a eta*_m^alpha = b eta*_m^beta, so
+gamma = 1/2 makes x = eta* (SPEC's form exactly); gamma = 0 makes x = eta.  The residual is
+in e, where the noise lives (it is additive, about 0.01 between seeds): a fit of ln s of
+pre-computed e_r would turn that noise into decades near both plateaus.  e_min, Delta_e, C,
+the master curve and gamma are fitted together, so no plateau has to be picked by hand and
+a run above the plateau (e_r > 1) is an ordinary residual.
 
-    eta*_m = (a/b)^(1/(beta - alpha)),   A = 1/s_m - A = a eta*_m^alpha,   s_m = 1/(2A),
+Crossover.  With a, b, alpha, beta fixed the curve is fixed; SPEC's
+s = 1/[A (x/x_m)^alpha + (1/s_m - A)(x/x_m)^beta] is pinned where the two power laws
+contribute equally, a x_m^alpha = b x_m^beta, so
 
-i.e. s(eta*_m) = s_m and A = 1/(2 s_m).  The loss is the mean squared residual of ln s:
-s spans decades, and a relative error is what the scatter of a run's e_r produces.  The
-parametrisation is unconstrained: ln a, ln b, alpha, and beta = alpha + exp(v) (so the two
-laws never swap labels between starts or bootstrap resamples).
+    x_m = (a/b)^(1/(beta - alpha)),   A = 1/s_m - A = a x_m^alpha,   s_m = 1/(2A).
 
-e_max law.  1/(e_max - e_min) = 1/Delta_e + C ln(p/p_Delta) is linear in ln p, so a change
-of the reference pressure p_Delta only reparametrises the same curve
-(Delta_e' = Delta_e / (1 + C Delta_e ln(p_Delta'/p_Delta))); the fit is least squares in
-e_max itself, with Delta_e = exp(u) > 0.
+x_m is reported as eta_star_m: it is the crossover in the fitted collapse variable x, which
+is eta*_m itself when gamma = 1/2.
+
+Z+ and Z- are each fitted as a logistic step in ln x with its own free gamma,
+
+    Z = Z_low + (Z_high - Z_low) / (1 + exp(-k (ln x - ln x_0))),
+
+the one-power-law case of the e model's e_r(x) with free levels: Z+ falls and Z- rises with
+cohesion between two levels (SPEC 7, item 4), and a second power law would add parameters
+that a coordination number's scatter does not pin.
+
+Weights.  Where a point (same parameters, different seeds) has replicates, each of its runs
+is weighted by 1/var, the variance of its replicates pooled with the campaign's pooled
+within-point variance (REPLICATE_PRIOR_DOF degrees of freedom of the pooled value, so two
+replicates that agree by chance do not get an infinite weight); runs without replicates get
+the pooled variance.  Without any replicates all weights are equal.
+
+Outliers.  After the first fit, the residuals scaled by sqrt(weight) are compared with their
+robust scale, 1.4826 times their median absolute deviation; a run beyond OUTLIER_K of those
+is flagged "outlier" and the model is fitted once more without it (no second pass).
+
+Uncertainties.  Percentile intervals from a bootstrap over runs: each resample draws the
+fitted runs with replacement (as multinomial weights) and is refitted from the optimum; the
+outlier set is kept fixed.  All parameters are unconstrained: Delta_e = exp(.), a and b
+through their logs, beta = alpha + exp(v) (so the two laws never swap labels between
+resamples).  Internally ln x is centred on the mean ln(p/sigma_e) of the fitted runs so that
+gamma and the amplitudes are not strongly correlated; reported values are uncentred.
 """
 
 from __future__ import annotations
@@ -55,30 +81,42 @@ def p_crit(sigma_c, sigma_e):
     return np.asarray(sigma_c) ** 2 / np.asarray(sigma_e)
 
 
+def collapse_variable(sigma_c, pressure, sigma_e, gamma):
+    """x = eta (p/sigma_e)^gamma: eta at gamma = 0, eta* at gamma = 1/2."""
+    return eta(sigma_c, pressure) * (np.asarray(pressure) / np.asarray(sigma_e)) ** gamma
+
+
 # --- optimisation ----------------------------------------------------------------------
-def _minimise(loss, x0, iterations: int = 300):
-    """L-BFGS (optax) from x0 for a fixed number of iterations; jit- and vmap-friendly.
-    Returns the best finite point met: once an exactly determined fit (two plateaus, two
-    parameters) reaches zero loss, later L-BFGS iterates (vanishing gradients in the
-    curvature pairs) can wander off to nonsense: Delta_e = 1e-10, C = -5.6 on a real
-    campaign."""
+def _minimise(loss, x0, iterations: int = 400, tol: float = 1e-9):
+    """L-BFGS (optax) from x0 until the gradient norm falls below tol or `iterations` are
+    spent; jit-friendly.  Most refits start at or near an optimum and stop after a few
+    iterations, which is what keeps a 400-resample bootstrap fast.  Returns the best finite
+    point met: once an exactly determined fit reaches zero loss, later L-BFGS iterates
+    (vanishing gradients in the curvature pairs) can wander off to nonsense (seen on a
+    two-plateau e_max fit of a real campaign)."""
     jax = _jax()
     import jax.numpy as jnp
     import optax
+    import optax.tree_utils as otu
 
     opt = optax.lbfgs()
     value_and_grad = optax.value_and_grad_from_state(loss)
 
-    def body(carry, _):
+    def body(carry):
         x, state, best_x, best_v = carry
         value, grad = value_and_grad(x, state=state)
         better = jnp.isfinite(value) & (value < best_v)
         best_x, best_v = jnp.where(better, x, best_x), jnp.where(better, value, best_v)
         updates, state = opt.update(grad, state, x, value=value, grad=grad, value_fn=loss)
-        return (optax.apply_updates(x, updates), state, best_x, best_v), None
+        return optax.apply_updates(x, updates), state, best_x, best_v
+
+    def going(carry):
+        state = carry[1]
+        count, grad = otu.tree_get(state, "count"), otu.tree_get(state, "grad")
+        return (count == 0) | ((count < iterations) & (otu.tree_norm(grad) >= tol))
 
     start = (x0, opt.init(x0), x0, jnp.asarray(jnp.inf, x0.dtype))
-    (x, _, best_x, best_v), _ = jax.lax.scan(body, start, None, length=iterations)
+    x, _, best_x, best_v = jax.lax.while_loop(going, body, start)
     last = loss(x)
     better = jnp.isfinite(last) & (last < best_v)
     return jnp.where(better, x, best_x), jnp.where(better, last, best_v)
@@ -87,154 +125,275 @@ def _minimise(loss, x0, iterations: int = 300):
 def _each(fit, rows, *shared):
     """fit(*row, *shared) for every row, one after another (lax.map), not vmapped: under
     vmap the line search's while_loop runs until every lane is done, and on some batches
-    (seen on 100 e_max bootstrap draws of a real campaign) that point never came, while
-    each fit alone ends in milliseconds."""
+    (seen on 100 bootstrap draws of a real campaign) that point never came, while each fit
+    alone ends in milliseconds."""
     return _jax().lax.map(lambda row: fit(*row, *shared), rows)
 
 
-# --- master curve ----------------------------------------------------------------------
-def master_log_s(params, log_eta_star):
-    """ln s of the master curve at ln eta*, params = (ln a, ln b, alpha, v)."""
+# --- the models ------------------------------------------------------------------------
+# e model parameters: e_min, ln Delta_e, C, ln a', ln b', alpha, v, gamma (a', b' for the
+# centred ln x; beta = alpha + exp(v)).  Z model: Z_low, Z_high, k, ln x_0', gamma.
+E_NAMES = ("e_min", "log_delta_e", "C", "log_a", "log_b", "alpha", "v", "gamma")
+Z_NAMES = ("Z_low", "Z_high", "k", "log_x0", "gamma")
+
+
+def _log_x(gamma, log_eta, log_ratio):
+    return log_eta + gamma * log_ratio
+
+
+def model_e(params, log_eta, log_ratio, log_p):
+    """e of the joint model; log_ratio = ln(p/sigma_e) - centre, log_p = ln(p/p_Delta)."""
     import jax.numpy as jnp
+    from jax.nn import sigmoid
 
-    log_a, log_b, alpha, v = params[0], params[1], params[2], params[3]
-    beta = alpha + jnp.exp(v)
-    return -jnp.logaddexp(log_a + alpha * log_eta_star, log_b + beta * log_eta_star)
+    e_min, delta, c = params[0], jnp.exp(params[1]), params[2]
+    log_a, log_b, alpha, v, gamma = params[3], params[4], params[5], params[6], params[7]
+    lx = _log_x(gamma, log_eta, log_ratio)
+    log_u = jnp.logaddexp(log_a + alpha * lx, log_b + (alpha + jnp.exp(v)) * lx)
+    return e_min + delta / (1.0 + c * delta * log_p) * sigmoid(log_u)
 
 
-def derived(params) -> dict[str, float]:
-    """The reported quantities from (ln a, ln b, alpha, v); all NaN when the two laws have
-    merged (beta = alpha to rounding, a degenerate fit): then no crossover exists."""
-    log_a, log_b, alpha, v = (float(x) for x in params)
-    keys = ("A", "alpha", "beta", "eta_star_m", "s_m", "a", "b")
-    with np.errstate(all="ignore"):
-        beta = alpha + np.exp(v)
-        log_eta_m = (log_a - log_b) / (beta - alpha)
-        big_a = np.exp(log_a + alpha * log_eta_m)
-        out = dict(zip(keys, (big_a, alpha, beta, np.exp(log_eta_m), 1.0 / (2.0 * big_a),
-                              np.exp(log_a), np.exp(log_b)), strict=True))
-    if not all(np.isfinite(x) and x != 0 for k, x in out.items() if k != "alpha"):
-        return dict.fromkeys(keys, math.nan)
-    return {k: float(x) for k, x in out.items()}
+def model_z(params, log_eta, log_ratio, log_p):
+    """Z of the logistic step in ln x (log_p unused: the same call as model_e)."""
+    from jax.nn import sigmoid
+
+    z_low, z_high, k, log_x0, gamma = params[0], params[1], params[2], params[3], params[4]
+    lx = _log_x(gamma, log_eta, log_ratio)
+    return z_low + (z_high - z_low) * sigmoid(k * (lx - log_x0))
+
+
+_MODELS = {"e": model_e, "Z": model_z}
 
 
 @functools.cache
-def _master_fitter(iterations: int):
+def _fitter(model: str, iterations: int):
+    """Jitted: fit every (start, weights) row; parameters where `fixed` is true stay at
+    their start value.  One compilation per model and data size."""
     jax = _jax()
     import jax.numpy as jnp
 
-    def fit(x0, log_eta, log_s, weights):
+    f = _MODELS[model]
+
+    def fit(x0, weights, fixed, scale, log_eta, log_ratio, log_p, y):
+        # In units of y's variance (scale), so that one gradient tolerance serves e and Z.
         def loss(p):
-            r = log_s - master_log_s(p, log_eta)
-            return jnp.sum(weights * r**2) / jnp.sum(weights)
+            q = jnp.where(fixed, x0, p)
+            r = y - f(q, log_eta, log_ratio, log_p)
+            return jnp.sum(weights * r**2) / jnp.sum(weights) / scale
 
-        return _minimise(loss, x0, iterations)
+        x, value = _minimise(loss, x0, iterations)
+        return jnp.where(fixed, x0, x), value * scale
 
-    # One fit per (start or resample, weights) row.
-    return jax.jit(lambda x0, log_eta, log_s, weights: _each(
-        lambda x, w, le, ls: fit(x, le, ls, w), (x0, weights), log_eta, log_s))
+    return jax.jit(lambda x0, weights, *shared: _each(fit, (x0, weights), *shared))
 
 
-def _starts(log_eta, log_s, count: int, rng) -> np.ndarray:
-    """Spread starting points: exponents from local slopes, amplitudes from the data."""
-    slope = -np.polyfit(log_eta, log_s, 1)[0]
+def replicate_weights(keys, y) -> np.ndarray:
+    """1/variance per run from the scatter of its replicates (same key), pooled with the
+    campaign's within-point variance; equal weights where no point has replicates."""
+    y = np.asarray(y, np.float64)
+    groups: dict[Any, list[int]] = {}
+    for i, k in enumerate(keys):
+        groups.setdefault(k, []).append(i)
+    sums = [(len(g) - 1, float(np.var(y[g], ddof=1)) * (len(g) - 1))
+            for g in groups.values() if len(g) > 1]
+    dof = sum(d for d, _ in sums)
+    if dof == 0:
+        return np.ones(len(y))
+    pooled = sum(s for _, s in sums) / dof
+    if pooled <= 0:
+        return np.ones(len(y))
+    var = np.full(len(y), pooled)
+    for g in groups.values():
+        if len(g) > 1:
+            d = len(g) - 1
+            var[g] = (float(np.var(y[g], ddof=1)) * d + REPLICATE_PRIOR_DOF * pooled) / (
+                d + REPLICATE_PRIOR_DOF)
+    return pooled / var  # relative weights: 1 for a run with the pooled scatter
+
+
+def robust_outliers(residuals, weights, k: float) -> tuple[np.ndarray, np.ndarray]:
+    """(flagged, z): z = residual sqrt(weight) over 1.4826 MAD of those, centred on their
+    median; flagged where |z| > k."""
+    r = np.asarray(residuals) * np.sqrt(np.asarray(weights))
+    centre = np.median(r)
+    scale = 1.4826 * np.median(np.abs(r - centre))
+    if not scale > 0:
+        return np.zeros(len(r), bool), np.zeros(len(r))
+    z = (r - centre) / scale
+    return np.abs(z) > k, z
+
+
+# --- derived quantities ----------------------------------------------------------------
+MASTER_KEYS = ("A", "alpha", "beta", "eta_star_m", "s_m", "a", "b")
+
+
+def derived(params) -> dict[str, float]:
+    """The master curve's reported quantities from uncentred (ln a, ln b, alpha, v); all NaN
+    when the two laws have merged (beta = alpha to rounding): then no crossover exists."""
+    log_a, log_b, alpha, v = (float(x) for x in params)
+    with np.errstate(all="ignore"):
+        beta = alpha + np.exp(v)
+        log_x_m = (log_a - log_b) / (beta - alpha)
+        big_a = np.exp(log_a + alpha * log_x_m)
+        out = dict(zip(MASTER_KEYS, (big_a, alpha, beta, np.exp(log_x_m), 1.0 / (2.0 * big_a),
+                                     np.exp(log_a), np.exp(log_b)), strict=True))
+    if not all(np.isfinite(x) and x != 0 for k, x in out.items() if k != "alpha"):
+        return dict.fromkeys(MASTER_KEYS, math.nan)
+    return {k: float(x) for k, x in out.items()}
+
+
+def _uncentre(p, centre: float) -> dict[str, float]:
+    """Reported values of an e-model parameter vector (ln x centred on `centre`)."""
+    e_min, log_delta, c, log_a, log_b, alpha, v, gamma = (float(x) for x in p)
+    beta = alpha + math.exp(v) if v < 700 else math.inf
+    raw = (log_a - alpha * gamma * centre, log_b - beta * gamma * centre, alpha, v)
+    out = {"e_min": e_min, "delta_e": math.exp(log_delta), "C": c, "gamma": gamma,
+           "log_a": raw[0], "log_b": raw[1], "v": v}
+    out.update(derived(raw))
+    return out
+
+
+def _uncentre_z(p, centre: float) -> dict[str, float]:
+    z_low, z_high, k, log_x0, gamma = (float(x) for x in p)
+    return {"Z_low": z_low, "Z_high": z_high, "k": k, "x_0": math.exp(log_x0 + gamma * centre),
+            "gamma": gamma}
+
+
+def _percentiles(samples: list[dict[str, float]], keys, level: float):
+    lo, hi = 100 * (1 - level) / 2, 100 * (1 + level) / 2
+    out = {}
+    for k in keys:
+        v = np.asarray([s[k] for s in samples], np.float64)
+        v = v[np.isfinite(v)]
+        out[k] = ((float(np.percentile(v, lo)), float(np.percentile(v, hi)))
+                  if len(v) else (math.nan, math.nan))
+    return out
+
+
+# --- the fits --------------------------------------------------------------------------
+@dataclasses.dataclass
+class _Data:
+    log_eta: np.ndarray
+    log_ratio: np.ndarray     # ln(p/sigma_e) - centre
+    log_p: np.ndarray         # ln(p/p_Delta)
+    y: np.ndarray
+    weights: np.ndarray
+    centre: float
+
+    def arrays(self):
+        return self.log_eta, self.log_ratio, self.log_p, self.y
+
+
+_CHUNK = 8       # fits per compiled call: one compilation serves any number of rows
+_BUCKET = 64     # points are padded (weight 0) to a multiple of this, for the same reason
+
+
+def _fit_rows(model, x0, weights, fixed, data: _Data, iterations):
+    """Fit each row of (x0, weights); returns (parameters, losses) per row."""
+    jnp = _jax().numpy
+    rows, n = len(x0), len(data.y)
+    pad = -n % _BUCKET
+    arrays = [np.concatenate([a, np.full(pad, a[0])]) for a in data.arrays()]
+    weights = np.concatenate([weights, np.zeros((rows, pad))], axis=1)
+    total = rows + (-rows % _CHUNK)
+    x0 = np.concatenate([x0, np.repeat(x0[:1], total - rows, axis=0)])
+    weights = np.concatenate([weights, np.repeat(weights[:1], total - rows, axis=0)])
+    scale = float(np.var(data.y)) or 1.0
+    fitter = _fitter(model, iterations)
+    shared = (jnp.asarray(fixed), jnp.asarray(scale, jnp.float64),
+              *(jnp.asarray(a, jnp.float64) for a in arrays))
+    params, losses = [], []
+    for k in range(0, total, _CHUNK):
+        p, v = fitter(jnp.asarray(x0[k:k + _CHUNK], jnp.float64),
+                      jnp.asarray(weights[k:k + _CHUNK], jnp.float64), *shared)
+        params.append(np.asarray(p))
+        losses.append(np.asarray(v))
+    return np.concatenate(params)[:rows], np.concatenate(losses)[:rows]
+
+
+def _e_starts(data: _Data, count: int, rng, gamma: float | None, c_free: bool) -> np.ndarray:
+    """Starts spread over gamma (unless fixed) and the exponents; plateaus from the data."""
+    y = data.y
+    lo, hi = np.percentile(y, 3), np.percentile(y, 97)
+    e_min, delta = lo - 0.02 * (hi - lo), 1.04 * (hi - lo) + 1e-6
+    e_r = np.clip((y - e_min) / delta, 0.02, 0.98)
+    log_u = np.log(e_r / (1 - e_r))
+    gammas = [gamma] if gamma is not None else [0.0, 0.5, 1.0]
     starts = []
-    for _ in range(count):
-        alpha = slope * rng.uniform(0.1, 1.0)
-        gap = slope * rng.uniform(0.2, 3.0) + 0.1
-        centre = rng.uniform(log_eta.min(), log_eta.max())
-        level = -np.interp(centre, np.sort(log_eta), log_s[np.argsort(log_eta)])
+    for k in range(count):
+        g = gammas[k % len(gammas)]
+        lx = _log_x(g, data.log_eta, data.log_ratio)
+        slope = max(abs(np.polyfit(lx, log_u, 1)[0]), 0.05)
+        alpha = slope * rng.uniform(0.2, 1.0)
+        gap = slope * rng.uniform(0.3, 3.0) + 0.1
+        centre = rng.uniform(np.percentile(lx, 20), np.percentile(lx, 80))
+        order = np.argsort(lx)
+        level = np.interp(centre, lx[order], log_u[order])
         log_a = level - math.log(2) - alpha * centre
         log_b = level - math.log(2) - (alpha + gap) * centre
-        starts.append([log_a, log_b, alpha, math.log(gap)])
+        starts.append([e_min, math.log(delta), 0.0, log_a, log_b, alpha, math.log(gap), g])
+    return np.asarray(starts)
+
+
+def _z_starts(data: _Data) -> np.ndarray:
+    y = data.y
+    lo, hi = np.percentile(y, 5), np.percentile(y, 95)
+    starts = []
+    for g in (0.0, 0.5, 1.0):
+        lx = _log_x(g, data.log_eta, data.log_ratio)
+        for k in (1.0, -1.0):
+            starts.append([lo, hi, k, float(np.median(lx)), g])
     return np.asarray(starts)
 
 
 @dataclasses.dataclass
-class MasterFit:
-    params: np.ndarray            # (ln a, ln b, alpha, v) at the optimum
-    values: dict[str, float]      # A, alpha, beta, eta_star_m, s_m, a, b
-    ci: dict[str, tuple[float, float]]
+class _Core:
+    """What the two kinds of fit share: the optimum, outliers and bootstrap samples."""
+    params: np.ndarray
     loss: float
-    r2: float                     # 1 - SS_res / SS_tot in ln s
-    residuals: np.ndarray         # ln s - model, per point
-    start_spread: float           # max |loss - best| over the starts that converged
-    n_points: int
-
-    def to_json(self) -> dict[str, Any]:
-        keys = ("A", "alpha", "beta", "eta_star_m", "s_m")
-        out = {k: {"value": self.values[k], "ci_low": self.ci[k][0], "ci_high": self.ci[k][1]}
-               for k in keys}
-        out.update({"a": self.values["a"], "b": self.values["b"], "r2_log_s": self.r2,
-                    "rms_log_s": math.sqrt(self.loss), "n_points": self.n_points})
-        if self.merged:
-            law = self.curve()
-            out["single_power_law"] = {"exponent": law["alpha"], "amplitude": law["a"]}
-        return out
-
-    @property
-    def merged(self) -> bool:
-        """The two laws merged (beta = alpha to rounding): no crossover exists."""
-        return not math.isfinite(self.values["alpha"])
-
-    def curve(self) -> dict[str, float]:
-        """(a, b, alpha, beta) of 1/s = a eta*^alpha + b eta*^beta to draw or differentiate.
-        Merged laws give the one law the data support, s = 1/(a eta*^alpha) with b = 0."""
-        if not self.merged:
-            return {k: self.values[k] for k in ("a", "b", "alpha", "beta")}
-        log_a, log_b, alpha = (float(x) for x in self.params[:3])
-        return {"a": math.exp(np.logaddexp(log_a, log_b)), "b": 0.0, "alpha": alpha,
-                "beta": alpha}
+    residuals: np.ndarray     # y - model, every row given (outliers included)
+    outliers: np.ndarray      # bool per row
+    z: np.ndarray             # robust z of each row's first-fit residual
+    start_spread: float
+    boot: np.ndarray          # bootstrap parameter vectors (finite rows)
+    weights: np.ndarray
 
 
-def fit_master_curve(eta_star_values, s_values, starts: int = 8, bootstrap: int = 400,
-                     level: float = 0.9, seed: int = 0, iterations: int = 300) -> MasterFit:
-    """Fit 1/s = a eta*^alpha + b eta*^beta in ln s; percentile bootstrap CIs (resampling
-    points with replacement, each resample started from the optimum)."""
-    jnp = _jax().numpy
-    x = np.log(np.asarray(eta_star_values, np.float64))
-    y = np.log(np.asarray(s_values, np.float64))
-    if len(x) < 5:
-        raise ValueError(f"the master curve has 4 parameters; {len(x)} points are too few")
-    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
-        raise ValueError("eta* and s must be positive and finite (flag runs with e_r "
-                         "outside (0, 1) before fitting)")
+def _fit_core(model, data: _Data, starts: np.ndarray, fixed: np.ndarray, bootstrap: int,
+              seed: int, iterations: int, outlier_k: float | None) -> _Core:
+    n = len(data.y)
     rng = np.random.default_rng(seed)
-    fitter = _master_fitter(iterations)
-    x0 = jnp.asarray(_starts(x, y, starts, rng))
-    ones = jnp.ones((starts, len(x)))
-    params, losses = fitter(x0, jnp.asarray(x), jnp.asarray(y), ones)
-    losses = np.asarray(losses)
-    best = int(np.nanargmin(losses))
-    optimum = np.asarray(params[best])
-    finite = losses[np.isfinite(losses)]
-    # Starts that ended within a whisker of the best are "the same optimum".
-    spread = float(np.max(np.abs(finite - losses[best]))) if len(finite) else math.nan
-    counts = rng.multinomial(len(x), np.full(len(x), 1.0 / len(x)), size=bootstrap)
-    boot, _ = fitter(jnp.tile(jnp.asarray(optimum), (bootstrap, 1)), jnp.asarray(x),
-                     jnp.asarray(y), jnp.asarray(counts, jnp.float64))
-    samples = [d for d in (derived(p) for p in np.asarray(boot) if np.all(np.isfinite(p)))
-               if all(math.isfinite(v) for v in d.values())]
-    lo, hi = 100 * (1 - level) / 2, 100 * (1 + level) / 2
-    keys = ("A", "alpha", "beta", "eta_star_m", "s_m", "a", "b")
-    ci = {k: (float(np.percentile([s[k] for s in samples], lo)),
-              float(np.percentile([s[k] for s in samples], hi)))
-          if samples else (math.nan, math.nan) for k in keys}
-    residuals = y - np.asarray(master_log_s(jnp.asarray(optimum), jnp.asarray(x)))
-    ss_tot = float(np.sum((y - y.mean()) ** 2))
-    r2 = 1.0 - float(np.sum(residuals**2)) / ss_tot if ss_tot > 0 else math.nan
-    return MasterFit(optimum, derived(optimum), ci, float(losses[best]), r2, residuals,
-                     spread, len(x))
+    w = np.asarray(data.weights, np.float64)
+
+    def best_of(x0, weights):
+        params, losses = _fit_rows(model, x0, np.tile(weights, (len(x0), 1)), fixed, data,
+                                   iterations)
+        best = int(np.nanargmin(np.where(np.isfinite(losses), losses, np.inf)))
+        finite = losses[np.isfinite(losses)]
+        # Starts that ended within a whisker of the best are "the same optimum".
+        spread = float(np.max(np.abs(finite - losses[best]))) if len(finite) else math.nan
+        return params[best], float(losses[best]), spread, params
+
+    optimum, loss, spread, ends = best_of(starts, w)
+    f = _MODELS[model]
+    predict = lambda p: np.asarray(f(p, *data.arrays()[:3]))  # noqa: E731
+    residuals = data.y - predict(optimum)
+    outliers, z = np.zeros(n, bool), np.zeros(n)
+    if outlier_k is not None:
+        outliers, z = robust_outliers(residuals, w, outlier_k)
+        if np.any(outliers):
+            w = np.where(outliers, 0.0, w)
+            # Restart from every start's end point as well as the optimum: leaving a point
+            # out can move the best basin.
+            optimum, loss, spread, _ = best_of(np.vstack([optimum[None], ends]), w)
+            residuals = data.y - predict(optimum)
+    counts = rng.multinomial(n, np.full(n, 1.0 / n), size=bootstrap) * w
+    boot, _ = _fit_rows(model, np.tile(optimum, (bootstrap, 1)), counts, fixed, data,
+                        iterations)
+    boot = boot[np.all(np.isfinite(boot), axis=1)]
+    return _Core(optimum, loss, residuals, outliers, z, spread, boot, w)
 
 
-def master_curve_e_r(values: dict[str, float], eta_star_values) -> np.ndarray:
-    """e_r of the fitted curve: 1 / (1 + s)."""
-    x = np.asarray(eta_star_values, np.float64)
-    inv_s = values["a"] * x ** values["alpha"] + values["b"] * x ** values["beta"]
-    return inv_s / (1.0 + inv_s)
-
-
-# --- e_max law -------------------------------------------------------------------------
 @dataclasses.dataclass
 class EmaxFit:
     delta_e: float
@@ -249,57 +408,161 @@ class EmaxFit:
                                             * np.log(p / self.p_ref_mpa))
 
 
-@functools.cache
-def _e_max_fitter(iterations: int):
-    jax = _jax()
-    import jax.numpy as jnp
+@dataclasses.dataclass
+class MasterFit:
+    """The joint model's optimum: values has e_min, delta_e, C, gamma and the master curve
+    (A, alpha, beta, eta_star_m = x_m, s_m, a, b); ci the percentile intervals."""
+    params: np.ndarray            # internal (centred) parameter vector at the optimum
+    values: dict[str, float]
+    ci: dict[str, tuple[float, float]]
+    loss: float                   # weighted mean squared residual in e
+    r2: float                     # 1 - SS_res / SS_tot in e (weighted)
+    residuals: np.ndarray         # e - model, per fitted row (outliers included)
+    start_spread: float
+    n_points: int                 # runs in the final fit (outliers left out)
+    gamma_fixed: bool = False
+    samples: list[dict[str, float]] = dataclasses.field(default_factory=list)
 
-    def fit(x0, lp, y):
-        def loss(p):
-            delta = jnp.exp(p[0])
-            return jnp.mean((y - delta / (1.0 + p[1] * delta * lp)) ** 2)
+    def to_json(self) -> dict[str, Any]:
+        keys = ("A", "alpha", "beta", "eta_star_m", "s_m")
+        out = {k: {"value": self.values[k], "ci_low": self.ci[k][0], "ci_high": self.ci[k][1]}
+               for k in keys}
+        out.update({"a": self.values["a"], "b": self.values["b"], "r2_e": self.r2,
+                    "rms_e": math.sqrt(self.loss), "n_points": self.n_points,
+                    "collapse_variable": "x = eta (p/sigma_e)^gamma; eta_star_m is the "
+                                         "crossover x_m (eta*_m when gamma = 1/2)"})
+        if self.merged:
+            law = self.curve()
+            out["single_power_law"] = {"exponent": law["alpha"], "amplitude": law["a"]}
+        return out
 
-        return _minimise(loss, x0, iterations)
+    @property
+    def merged(self) -> bool:
+        """The two laws merged (beta = alpha to rounding): no crossover exists."""
+        return not math.isfinite(self.values["alpha"])
 
-    # One compilation per number of pressures; the second fits each bootstrap draw.
-    return jax.jit(fit), jax.jit(lambda x0, lp, y: _each(
-        lambda x, yy, lpp: fit(x, lpp, yy), (x0, y), lp))
+    @property
+    def gamma(self) -> float:
+        return self.values["gamma"]
+
+    def curve(self) -> dict[str, float]:
+        """(a, b, alpha, beta, gamma) of 1/s = a x^alpha + b x^beta, x = eta (p/sigma_e)^gamma,
+        to draw or differentiate.  Merged laws give the one law the data support,
+        s = 1/(a x^alpha) with b = 0."""
+        if not self.merged:
+            out = {k: self.values[k] for k in ("a", "b", "alpha", "beta")}
+        else:
+            alpha = float(self.params[5])
+            log_a, log_b = self.values["log_a"], self.values["log_b"]
+            out = {"a": math.exp(np.logaddexp(log_a, log_b)), "b": 0.0, "alpha": alpha,
+                   "beta": alpha}
+        return {**out, "gamma": self.gamma}
+
+    def e_r(self, sigma_c, pressure, sigma_e) -> np.ndarray:
+        c = self.curve()
+        return master_curve_e_r(c, collapse_variable(sigma_c, pressure, sigma_e, c["gamma"]))
 
 
-def _e_max_start(lp, y) -> list[float]:
-    # The exact linear fit of 1/(e_max - e_min) against ln(p/p_ref).
-    slope, intercept = np.polyfit(lp, 1.0 / y, 1)
-    return [math.log(1.0 / max(intercept, 1e-6)), slope]
+def master_curve_e_r(values: dict[str, float], x_values) -> np.ndarray:
+    """e_r of the fitted curve at the collapse variable x: 1 / (1 + s)."""
+    x = np.asarray(x_values, np.float64)
+    inv_s = values["a"] * x ** values["alpha"] + values["b"] * x ** values["beta"]
+    return inv_s / (1.0 + inv_s)
 
 
-def fit_e_max(pressure_mpa, e_max_values, e_min: float, p_ref_mpa: float = 0.01,
-              iterations: int = 500) -> EmaxFit:
-    """Least squares in e_max of e_min + Delta_e / (1 + C Delta_e ln(p/p_ref))."""
-    jnp = _jax().numpy
-    lp = np.log(np.asarray(pressure_mpa, np.float64) / p_ref_mpa)
-    y = np.asarray(e_max_values, np.float64) - e_min
-    if np.any(y <= 0):
-        raise ValueError("plateau void ratios must exceed e_min")
-    params, value = _e_max_fitter(iterations)[0](jnp.asarray(_e_max_start(lp, y)),
-                                                 jnp.asarray(lp), jnp.asarray(y))
-    return EmaxFit(float(jnp.exp(params[0])), float(params[1]), p_ref_mpa, e_min,
-                   float(value))
+@dataclasses.dataclass
+class ZFit:
+    """Logistic step of Z+ or Z- in ln x with free gamma."""
+    values: dict[str, float]      # Z_low, Z_high, k, x_0, gamma
+    ci: dict[str, tuple[float, float]]
+    rms: float
+    n_points: int
+    outliers: list[str]
+
+    def to_json(self) -> dict[str, Any]:
+        out = {"value": self.values["gamma"], "ci_low": self.ci["gamma"][0],
+               "ci_high": self.ci["gamma"][1], "n_points": self.n_points, "rms": self.rms,
+               "outliers": self.outliers}
+        out["model"] = {k: self.values[k] for k in ("Z_low", "Z_high", "k", "x_0")}
+        return out
+
+
+def _data(sigma_c, pressure, sigma_e, y, weights, p_ref_mpa) -> _Data:
+    ratio = np.log(np.asarray(pressure, np.float64) / np.asarray(sigma_e, np.float64))
+    centre = float(np.mean(ratio))
+    return _Data(np.log(eta(sigma_c, pressure)), ratio - centre,
+                 np.log(np.asarray(pressure, np.float64) / p_ref_mpa),
+                 np.asarray(y, np.float64), np.asarray(weights, np.float64), centre)
+
+
+def fit_joint(sigma_c, pressure, sigma_e, void_ratio, weights=None, p_ref_mpa: float = 0.01,
+              gamma: float | None = None, starts: int = 12, bootstrap: int = 400,
+              level: float = 0.9, seed: int = 0, iterations: int = 400,
+              outlier_k: float | None = None) -> tuple[MasterFit, np.ndarray, np.ndarray]:
+    """The joint model of e fitted to the given runs.  gamma=None fits the collapse
+    exponent; a number fixes it (0.5: SPEC's eta* form).  C is fixed to 0 when the runs
+    span one pressure (then it is not identifiable).  Returns (fit, outlier flags, robust
+    z of the residuals), the last two per run given."""
+    n = len(np.asarray(void_ratio))
+    if n < 12:
+        raise ValueError(f"the joint model has 8 parameters; {n} runs are too few")
+    w = np.ones(n) if weights is None else np.asarray(weights, np.float64)
+    data = _data(sigma_c, pressure, sigma_e, void_ratio, w, p_ref_mpa)
+    c_free = len(np.unique(np.round(np.asarray(pressure, np.float64), 12))) > 1
+    fixed = np.zeros(len(E_NAMES), bool)
+    fixed[E_NAMES.index("C")] = not c_free
+    fixed[E_NAMES.index("gamma")] = gamma is not None
+    rng = np.random.default_rng(seed)
+    core = _fit_core("e", data, _e_starts(data, starts, rng, gamma, c_free), fixed,
+                     bootstrap, seed, iterations, outlier_k)
+    values = _uncentre(core.params, data.centre)
+    samples = [_uncentre(p, data.centre) for p in core.boot]
+    keys = ("e_min", "delta_e", "C", "gamma") + MASTER_KEYS
+    ci = _percentiles(samples, keys, level)
+    kept = core.weights > 0
+    wk, yk = core.weights[kept], data.y[kept]
+    mean = np.sum(wk * yk) / np.sum(wk)
+    ss_tot = float(np.sum(wk * (yk - mean) ** 2))
+    r2 = 1 - float(np.sum(wk * core.residuals[kept] ** 2)) / ss_tot if ss_tot > 0 else math.nan
+    fit = MasterFit(core.params, values, ci, core.loss, r2, core.residuals, core.start_spread,
+                    int(np.sum(kept)), gamma is not None, samples)
+    return fit, core.outliers, core.z
+
+
+def fit_z_collapse(sigma_c, pressure, sigma_e, z_values, weights=None, bootstrap: int = 400,
+                   level: float = 0.9, seed: int = 0, iterations: int = 400,
+                   outlier_k: float | None = None, run_ids=None) -> ZFit:
+    """The logistic step of Z+ or Z- in ln x, x = eta (p/sigma_e)^gamma, gamma free."""
+    n = len(np.asarray(z_values))
+    if n < 8:
+        raise ValueError(f"the Z model has 5 parameters; {n} runs are too few")
+    w = np.ones(n) if weights is None else np.asarray(weights, np.float64)
+    data = _data(sigma_c, pressure, sigma_e, z_values, w, 1.0)
+    core = _fit_core("Z", data, _z_starts(data), np.zeros(len(Z_NAMES), bool), bootstrap,
+                     seed, iterations, outlier_k)
+    samples = [_uncentre_z(p, data.centre) for p in core.boot]
+    ids = np.arange(n) if run_ids is None else np.asarray(run_ids)
+    return ZFit(_uncentre_z(core.params, data.centre),
+                _percentiles(samples, ("gamma", "Z_low", "Z_high", "k", "x_0"), level),
+                math.sqrt(core.loss), int(np.sum(core.weights > 0)),
+                [str(r) for r in ids[core.outliers]])
 
 
 # --- campaign analysis -----------------------------------------------------------------
 DEFORMABLE_RATIO = 0.05        # sigma_c/sigma_e above this leaves the rigid-particle model
-PLATEAU_MIN_ETA = 1.0          # e_max candidates: cohesion at least the applied pressure
-PLATEAU_TOL = 0.05             # ... whose e stays within this of the plateau mean
-E_MIN_DECADES = 1.0            # e_min: runs within this many decades of the lowest eta*
+OUTLIER_K = 4.0                # robust standard deviations beyond which a run is an outlier
+REPLICATE_PRIOR_DOF = 2.0      # degrees of freedom given to the pooled replicate variance
+PLATEAU_E_R = 0.1              # runs with fitted e_r below this (above 1 - this) pin a plateau
 COLLAPSE_NEIGHBOURS = 6
+MEASURES = ("box", "bulk")
 _FAMILY_KEYS = {"alpha_n": "damping", "wall_mass_ratio": "wall_mass",
                 "initial_void_ratio": "initial_void"}
-_TABLE_KEYS = {"sigma_c": "sigma_c_mpa", "pressure": "pressure_mpa", "sigma_e": "sigma_e_mpa",
+_PARAM_KEYS = {"sigma_c": "sigma_c_mpa", "pressure": "pressure_mpa", "sigma_e": "sigma_e_mpa",
                "alpha_n": "alpha_n", "wall_mass_ratio": "wall_mass_ratio",
-               "initial_void_ratio": "initial_void_ratio", "n_particles": "n_particles",
-               "void_ratio": "void_ratio", "packing_fraction": "packing_fraction", "Z": "Z",
-               "Z_plus": "Z_plus", "Z_minus": "Z_minus", "beta_plus": "beta_plus",
-               "beta_minus": "beta_minus"}
+               "initial_void_ratio": "initial_void_ratio", "n_particles": "n_particles"}
+_MEASURED = ("void_ratio", "packing_fraction", "Z", "Z_plus", "Z_minus", "beta_plus",
+             "beta_minus")
+_BULK_EXTRA = ("bulk_width", "bulk_n_particles")
 
 
 def collapse_metric(x, y, neighbours: int = COLLAPSE_NEIGHBOURS) -> dict[str, float]:
@@ -334,12 +597,31 @@ def _reference_values(values) -> float:
     return float(uniq[np.argmax(counts)])
 
 
-def campaign_table(runs: dict) -> dict[str, np.ndarray]:
-    """One row per run: parameters, final scalars, eta, eta*, p_crit and the family."""
+def campaign_table(runs: dict, measure: str = "box") -> dict[str, np.ndarray]:
+    """One row per run: parameters, final scalars, eta, eta*, p_crit and the family.
+
+    measure "box" reads the whole-box scalars (void_ratio, Z, ...); "bulk" reads those of
+    the box's interior, stored as the same names with a "bulk_" prefix (and bulk_width, the
+    wall distance in diameters, and bulk_n_particles).  A finished run without one of them
+    is a ValueError naming the attribute."""
+    if measure not in MEASURES:
+        raise ValueError(f"measure must be one of {', '.join(MEASURES)}, got {measure!r}")
     ids = sorted(runs)
     attrs = [runs[r]["attrs"] for r in ids]
+    prefix = "bulk_" if measure == "bulk" else ""
+    if measure == "bulk":
+        done = [a for a in attrs if str(a.get("status", "")) == "done"]
+        for key in [prefix + k for k in _MEASURED] + list(_BULK_EXTRA):
+            lacking = sum(key not in a for a in done)
+            if lacking:
+                raise ValueError(f"--measure bulk needs the run attribute {key!r}, which "
+                                 f"{lacking} of {len(done)} finished runs lack (the "
+                                 "campaign was written without bulk measurements)")
     table: dict[str, np.ndarray] = {"run_id": np.asarray(ids, dtype=object)}
-    for name, key in _TABLE_KEYS.items():
+    keys = {**_PARAM_KEYS, **{k: prefix + k for k in _MEASURED}}
+    if measure == "bulk":
+        keys.update({k: k for k in _BULK_EXTRA})
+    for name, key in keys.items():
         table[name] = np.asarray([float(a.get(key, math.nan)) for a in attrs], np.float64)
     table["converged"] = np.asarray([bool(a.get("converged", False)) for a in attrs])
     table["status"] = np.asarray([str(a.get("status", "")) for a in attrs], dtype=object)
@@ -369,14 +651,18 @@ class Analysis:
     collapse: dict[str, dict[str, float]]
     notes: list[str]
     settings: dict[str, Any]
+    z_fits: dict[str, ZFit | None] = dataclasses.field(default_factory=dict)
+    outliers: list[dict[str, Any]] = dataclasses.field(default_factory=list)
+
+    def flag_counts(self) -> dict[str, int]:
+        counts: dict[str, int] = {}
+        for entry in self.table["flags"]:
+            for reason in filter(None, entry.split(",")):
+                counts[reason] = counts.get(reason, 0) + 1
+        return counts
 
     def to_json(self) -> dict[str, Any]:
         t = self.table
-        flags = [f for f in t["flags"] if f]
-        counts: dict[str, int] = {}
-        for entry in flags:
-            for reason in entry.split(","):
-                counts[reason] = counts.get(reason, 0) + 1
         law = None
         if self.e_max_fit is not None:
             law = {k: {"value": getattr(self.e_max_fit, k), "ci_low": self.e_max_ci[k][0],
@@ -384,58 +670,39 @@ class Analysis:
             law["p_ref_mpa"] = self.e_max_fit.p_ref_mpa
             law["points"] = {k: [float(v) for v in vals]
                              for k, vals in self.e_max_points.items()}
-        return {"n_runs": len(t["run_id"]), "n_used": int(np.sum(t["used"])),
-                "flag_counts": counts, "settings": self.settings, "e_min": self.e_min,
-                "e_max_law": law,
-                "master_curve": None if self.master is None else self.master.to_json(),
-                "collapse": self.collapse, "notes": self.notes}
+        gamma = None
+        if self.master is not None:
+            m = self.master
+            gamma = {"value": m.gamma, "ci_low": m.ci["gamma"][0], "ci_high": m.ci["gamma"][1],
+                     "fixed": m.gamma_fixed}
+        out = {"n_runs": len(t["run_id"]), "n_used": int(np.sum(t["used"])),
+               "flag_counts": self.flag_counts(), "settings": self.settings,
+               "collapse_exponent": gamma}
+        for key in ("Z_plus", "Z_minus"):
+            z = self.z_fits.get(key)
+            out[f"collapse_exponent_{key}"] = None if z is None else z.to_json()
+        out.update({"e_min": self.e_min, "e_max_law": law,
+                    "master_curve": None if self.master is None else self.master.to_json(),
+                    "outliers": self.outliers, "outlier_rule": OUTLIER_RULE,
+                    "collapse": self.collapse, "notes": self.notes})
+        return out
 
 
-def _e_min(t, used, decades: float, level: float):
-    main = used & (t["family"] == "main")
-    if not np.any(main):
-        return None
-    cut = np.min(t["eta_star"][main]) * 10**decades
-    pick = main & (t["eta_star"] <= cut)
-    e = t["void_ratio"][pick]
-    error = float(np.std(e, ddof=1) / math.sqrt(len(e))) if len(e) > 1 else math.nan
-    z = _normal_quantile(0.5 + level / 2)
-    value = float(np.mean(e))
-    return {"value": value, "error": error, "ci_low": value - z * error,
-            "ci_high": value + z * error, "n": int(len(e)), "eta_star_max": float(cut),
-            "spread": float(np.ptp(e))}
+OUTLIER_RULE = (f"|residual| sqrt(weight) beyond {OUTLIER_K:g} x 1.4826 MAD of those (about "
+                f"{OUTLIER_K:g} robust standard deviations) after the first fit; the model is "
+                "refitted once without them")
 
 
-def _normal_quantile(q: float) -> float:
-    from statistics import NormalDist
-
-    return NormalDist().inv_cdf(q)
-
-
-def _plateaus(t, used, min_eta: float, tol: float):
-    """Per pressure: grow the plateau from the highest eta* down while e stays within tol
-    of the running mean (at least two runs)."""
-    rows = []
-    for p in np.unique(t["pressure"][used & (t["family"] == "main")]):
-        cand = np.flatnonzero(used & (t["family"] == "main") & (t["pressure"] == p)
-                              & (t["eta"] >= min_eta))
-        cand = cand[np.argsort(-t["eta_star"][cand])]
-        chosen: list[int] = []
-        for i in cand:
-            if chosen and abs(t["void_ratio"][i] - np.mean(t["void_ratio"][chosen])) > tol:
-                break
-            chosen.append(int(i))
-        if len(chosen) >= 2:
-            e = t["void_ratio"][chosen]
-            rows.append((p, e.mean(), np.std(e, ddof=1) / math.sqrt(len(e)), len(e)))
-    if not rows:
-        return None
-    cols = np.asarray(rows, np.float64).T
-    return {"pressure": cols[0], "e_max": cols[1], "error": cols[2], "n": cols[3]}
+def _point_keys(t, rows) -> list[tuple]:
+    """Replicates share every parameter but the seed."""
+    cols = ("sigma_c", "pressure", "sigma_e", "alpha_n", "wall_mass_ratio",
+            "initial_void_ratio", "n_particles")
+    return [tuple(float(f"{t[c][i]:.6g}") for c in cols) for i in np.flatnonzero(rows)]
 
 
 def analyse(runs: dict, p_ref_mpa: float = 0.01, include_unconverged: bool = False,
-            bootstrap: int = 400, level: float = 0.9, seed: int = 0) -> Analysis:
+            bootstrap: int = 400, level: float = 0.9, seed: int = 0, measure: str = "box",
+            gamma: float | None = None) -> Analysis:
     """The SPEC 6 analysis of a campaign (runs as from store.read_runs).
 
     Flagging (a flagged run is kept in the table and the figures, and left out of the
@@ -444,11 +711,12 @@ def analyse(runs: dict, p_ref_mpa: float = 0.01, include_unconverged: bool = Fal
       not_converged  it hit max_steps before its stop rule (unless include_unconverged);
       deformable     sigma_c/sigma_e > 0.05: overlaps beyond 5 % of d, outside the
                      rigid-particle scaling (SPEC 4);
-      e_r_outside    e_r not inside (0, 1), so s is undefined (master-curve fit only).
+      outlier        its residual from the joint model of e is an outlier by OUTLIER_RULE.
     Only the main family (runs at the campaign's reference alpha_n, m_w/m and e_i) enters
-    e_min, e_max and the master curve; the others enter their own collapses.
+    the joint model and the Z collapse exponents; the others enter their own collapses.
+    gamma fixes the collapse exponent of e (None: fitted).
     """
-    t = campaign_table(runs)
+    t = campaign_table(runs, measure)
     n = len(t["run_id"])
     notes: list[str] = []
     flags = [[] for _ in range(n)]
@@ -459,73 +727,103 @@ def analyse(runs: dict, p_ref_mpa: float = 0.01, include_unconverged: bool = Fal
             flags[i].append("not_converged")
         if t["sigma_c"][i] / t["sigma_e"][i] > DEFORMABLE_RATIO:
             flags[i].append("deformable")
-    base_used = np.asarray([not f for f in flags])
-    e_min = _e_min(t, base_used, E_MIN_DECADES, level)
-    if e_min is None:
-        notes.append("e_min: no usable main-family run")
-    plateaus = _plateaus(t, base_used, PLATEAU_MIN_ETA, PLATEAU_TOL)
-    fit, fit_ci = None, {}
-    if e_min is not None and plateaus is not None and len(plateaus["pressure"]) >= 2:
-        fit = fit_e_max(plateaus["pressure"], plateaus["e_max"], e_min["value"], p_ref_mpa)
-        fit_ci = _e_max_ci(plateaus, e_min["value"], p_ref_mpa, bootstrap, level, seed)
-    else:
-        notes.append(f"e_max law: needs plateau runs (eta >= {PLATEAU_MIN_ETA:g}, e within "
-                     f"{PLATEAU_TOL:g}) at two or more pressures")
-    e_r = np.full(n, math.nan)
-    if fit is not None:
-        e_max = fit.e_max(t["pressure"])
-        e_r = (t["void_ratio"] - e_min["value"]) / (e_max - e_min["value"])
-        phi_lo, phi_hi = 1.0 / (1.0 + e_max), 1.0 / (1.0 + e_min["value"])
-        t["phi_r"] = (t["packing_fraction"] - phi_lo) / (phi_hi - phi_lo)
-    else:
-        t["phi_r"] = np.full(n, math.nan)
-    t["e_r"] = e_r
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t["s"] = np.where((e_r > 0) & (e_r < 1), (1 - e_r) / e_r, math.nan)
-    for i in range(n):
-        if fit is not None and not (0 < e_r[i] < 1) and t["family"][i] == "main":
-            flags[i].append("e_r_outside")
-    t["flags"] = np.asarray([",".join(f) for f in flags], dtype=object)
-    t["used"] = np.asarray([not f for f in flags])
-    master = None
-    fit_rows = t["used"] & (t["family"] == "main") & np.isfinite(t["s"])
-    if np.sum(fit_rows) >= 5:
-        master = fit_master_curve(t["eta_star"][fit_rows], t["s"][fit_rows],
-                                  bootstrap=bootstrap, level=level, seed=seed)
-        if not math.isfinite(master.values["eta_star_m"]):
+    base = np.asarray([not f for f in flags]) & (t["family"] == "main")
+    rows = base & np.isfinite(t["void_ratio"])
+    idx = np.flatnonzero(rows)
+    master, outliers, e_min, points, law, law_ci = None, [], None, None, None, {}
+    for key in ("e_r", "s", "phi_r", "x", "e_fit", "residual_z"):
+        t[key] = np.full(n, math.nan)
+    if len(idx) >= 12:
+        w = replicate_weights(_point_keys(t, rows), t["void_ratio"][rows])
+        master, out, z = fit_joint(t["sigma_c"][rows], t["pressure"][rows], t["sigma_e"][rows],
+                                   t["void_ratio"][rows], w, p_ref_mpa, gamma,
+                                   bootstrap=bootstrap, level=level, seed=seed,
+                                   outlier_k=OUTLIER_K)
+        t["residual_z"][idx] = z
+        for i, zi, r in zip(idx[out], z[out], master.residuals[out], strict=True):
+            flags[i].append("outlier")
+            outliers.append({"run_id": str(t["run_id"][i]), "z": float(zi),
+                             "residual_e": float(r)})
+        v = master.values
+        law = EmaxFit(v["delta_e"], v["C"], p_ref_mpa, v["e_min"], master.loss)
+        law_ci = {k: master.ci[k] for k in ("delta_e", "C")}
+        if master.merged:
             notes.append("master curve: the two power laws merged (one law fits these "
                          "data), so the crossover is undefined")
-    elif fit is not None:
-        notes.append(f"master curve: {int(np.sum(fit_rows))} usable runs with e_r in (0, 1); "
-                     "5 or more are needed")
+        if gamma is None and len(np.unique(t["sigma_e"][rows])) < 2:
+            notes.append("collapse exponent: the runs span one sigma_e, so gamma only trades "
+                         "off with the amplitudes")
+    else:
+        notes.append(f"joint model: {len(idx)} usable main-family runs; 12 or more are needed")
+    if law is not None:
+        e_max = law.e_max(t["pressure"])
+        t["e_r"] = (t["void_ratio"] - law.e_min) / (e_max - law.e_min)
+        t["x"] = collapse_variable(t["sigma_c"], t["pressure"], t["sigma_e"], master.gamma)
+        t["e_fit"] = law.e_min + (e_max - law.e_min) * master.e_r(
+            t["sigma_c"], t["pressure"], t["sigma_e"])
+        phi_lo, phi_hi = 1.0 / (1.0 + e_max), 1.0 / (1.0 + law.e_min)
+        t["phi_r"] = (t["packing_fraction"] - phi_lo) / (phi_hi - phi_lo)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t["s"] = np.where((t["e_r"] > 0) & (t["e_r"] < 1), (1 - t["e_r"]) / t["e_r"],
+                              math.nan)
+        e_min, points = _plateau_summaries(t, rows & ~np.isin(np.arange(n), idx[out]), master,
+                                           law, level)
+    t["flags"] = np.asarray([",".join(f) for f in flags], dtype=object)
+    t["used"] = np.asarray([not f for f in flags])
+    z_fits = _z_fits(t, bootstrap, level, seed, notes)
     settings = {"p_ref_mpa": p_ref_mpa, "include_unconverged": include_unconverged,
-                "deformable_ratio": DEFORMABLE_RATIO, "plateau_min_eta": PLATEAU_MIN_ETA,
-                "plateau_tol": PLATEAU_TOL, "e_min_decades": E_MIN_DECADES,
+                "measure": measure, "gamma_fixed": gamma,
+                "deformable_ratio": DEFORMABLE_RATIO, "outlier_k": OUTLIER_K,
+                "replicate_prior_dof": REPLICATE_PRIOR_DOF, "plateau_e_r": PLATEAU_E_R,
                 "collapse_neighbours": COLLAPSE_NEIGHBOURS, "level": level,
                 "bootstrap": bootstrap}
-    return Analysis(t, e_min, plateaus, fit, fit_ci, master, _collapses(t, notes), notes,
-                    settings)
+    return Analysis(t, e_min, points, law, law_ci, master, _collapses(t, notes), notes,
+                    settings, z_fits, outliers)
 
 
-def _e_max_ci(plateaus, e_min: float, p_ref_mpa: float, bootstrap: int, level: float,
-              seed: int, iterations: int = 500) -> dict[str, tuple[float, float]]:
-    """Parametric bootstrap: each plateau value redrawn from its standard error."""
-    jnp = _jax().numpy
-    rng = np.random.default_rng(seed)
-    err = np.nan_to_num(plateaus["error"])
-    lp = np.log(plateaus["pressure"] / p_ref_mpa)
-    draws = plateaus["e_max"] + err * rng.standard_normal((bootstrap, len(err))) - e_min
-    draws = draws[np.all(draws > 0, axis=1)]
-    if not len(draws):
-        return {"delta_e": (math.nan, math.nan), "C": (math.nan, math.nan)}
-    x0 = np.asarray([_e_max_start(lp, d) for d in draws])
-    params, _ = _e_max_fitter(iterations)[1](jnp.asarray(x0), jnp.asarray(lp),
-                                             jnp.asarray(draws))
-    params = np.asarray(params)
-    samples = {"delta_e": np.exp(params[:, 0]), "C": params[:, 1]}
+def _plateau_summaries(t, rows, master: MasterFit, law: EmaxFit, level: float):
+    """e_min with its interval and the runs that pin it (fitted e_r < PLATEAU_E_R); e_max(p)
+    at each pressure with its interval and the count of runs near it."""
+    e_r_fit = master.e_r(t["sigma_c"], t["pressure"], t["sigma_e"])
+    samples = master.samples
+    low = rows & (e_r_fit < PLATEAU_E_R)
+    boot = np.asarray([s["e_min"] for s in samples])
+    e_min = {"value": law.e_min, "error": float(np.std(boot, ddof=1)) if len(boot) > 1
+             else math.nan, "ci_low": master.ci["e_min"][0], "ci_high": master.ci["e_min"][1],
+             "n": int(np.sum(low)),
+             "eta_star_max": float(np.max(t["eta_star"][low])) if np.any(low) else math.nan,
+             "spread": float(np.ptp(t["void_ratio"][low])) if np.any(low) else math.nan}
     lo, hi = 100 * (1 - level) / 2, 100 * (1 + level) / 2
-    return {k: (float(np.percentile(v, lo)), float(np.percentile(v, hi)))
-            for k, v in samples.items()}
+    cols: dict[str, list[float]] = {k: [] for k in ("pressure", "e_max", "ci_low", "ci_high",
+                                                    "n")}
+    for p in np.unique(t["pressure"][rows]):
+        draws = [EmaxFit(s["delta_e"], s["C"], law.p_ref_mpa, s["e_min"], 0.0).e_max(p)
+                 for s in samples]
+        draws = np.asarray(draws, np.float64)
+        draws = draws[np.isfinite(draws)]
+        near = rows & (t["pressure"] == p) & (e_r_fit > 1 - PLATEAU_E_R)
+        for key, value in (("pressure", p), ("e_max", float(law.e_max(p))),
+                           ("ci_low", np.percentile(draws, lo) if len(draws) else math.nan),
+                           ("ci_high", np.percentile(draws, hi) if len(draws) else math.nan),
+                           ("n", int(np.sum(near)))):
+            cols[key].append(float(value))
+    return e_min, {k: np.asarray(v, np.float64) for k, v in cols.items()}
+
+
+def _z_fits(t, bootstrap: int, level: float, seed: int, notes: list[str]):
+    out: dict[str, ZFit | None] = {}
+    for key in ("Z_plus", "Z_minus"):
+        rows = t["used"] & (t["family"] == "main") & np.isfinite(t[key])
+        out[key] = None
+        if np.sum(rows) < 12:
+            notes.append(f"collapse exponent of {key}: {int(np.sum(rows))} usable runs; 12 or "
+                         "more are needed")
+            continue
+        w = replicate_weights(_point_keys(t, rows), t[key][rows])
+        out[key] = fit_z_collapse(t["sigma_c"][rows], t["pressure"][rows], t["sigma_e"][rows],
+                                  t[key][rows], w, bootstrap, level, seed,
+                                  outlier_k=OUTLIER_K, run_ids=t["run_id"][rows])
+    return out
 
 
 def _collapses(t, notes: list[str]) -> dict[str, dict[str, float]]:
@@ -555,14 +853,16 @@ def _collapses(t, notes: list[str]) -> dict[str, dict[str, float]]:
 
 
 # --- slopes d e / d ln sigma_e ------------------------------------------------------------
-def master_slope_sigma_e(values: dict[str, float], e_span, eta_star_values) -> np.ndarray:
-    """d e / d ln sigma_e implied by the master curve: -1/2 (e_max - e_min) d e_r / d ln eta*
-    (eta* ~ sigma_e^-1/2), with e_r = u/(1 + u), u = a eta*^alpha + b eta*^beta."""
-    x = np.asarray(eta_star_values, np.float64)
+def master_slope_sigma_e(values: dict[str, float], e_span, x_values) -> np.ndarray:
+    """d e / d ln sigma_e implied by the master curve: -gamma (e_max - e_min) d e_r / d ln x
+    (x = eta (p/sigma_e)^gamma; gamma from values, 1/2 if absent, i.e. x = eta*), with
+    e_r = u/(1 + u), u = a x^alpha + b x^beta."""
+    x = np.asarray(x_values, np.float64)
     a, b, alpha, beta = values["a"], values["b"], values["alpha"], values["beta"]
+    gamma = values.get("gamma", 0.5)
     u = a * x**alpha + b * x**beta
     de_r = (alpha * a * x**alpha + beta * b * x**beta) / (1.0 + u) ** 2
-    return -0.5 * np.asarray(e_span, np.float64) * de_r
+    return -gamma * np.asarray(e_span, np.float64) * de_r
 
 
 def sigma_e_slopes(analysis: Analysis) -> dict[str, np.ndarray]:
@@ -592,7 +892,8 @@ def sigma_e_slopes(analysis: Analysis) -> dict[str, np.ndarray]:
             master = math.nan
             if values is not None:
                 span = analysis.e_max_fit.e_max(p) - analysis.e_max_fit.e_min
-                master = float(master_slope_sigma_e(values, span, x))
+                xg = float(collapse_variable(sc, p, sigma_e, values["gamma"]))
+                master = float(master_slope_sigma_e(values, span, xg))
             for key, value in (("sigma_c", sc), ("pressure", p), ("sigma_e", sigma_e),
                                ("eta_star", x), ("fd_slope", slope), ("master_slope", master)):
                 out[key].append(value)

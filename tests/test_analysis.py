@@ -51,9 +51,9 @@ def test_flagging_rules_and_families():
     unconverged = scaling.analyse(runs, include_unconverged=True, bootstrap=20)
     assert "not_converged" not in dict(zip(unconverged.table["run_id"],
                                            unconverged.table["flags"], strict=True))["c"]
-    # e_min: the two cohesionless runs (within a decade of the lowest eta*).
-    assert a.e_min["n"] == 2 and a.e_min["value"] == pytest.approx(0.81)
-    assert a.e_min["error"] == pytest.approx(0.01)
+    # Five usable main runs are too few for the 8-parameter joint model: no fit, said so.
+    assert a.e_min is None and a.master is None and a.e_max_fit is None
+    assert any(n.startswith("joint model: 3 usable") for n in a.notes), a.notes
 
 
 def test_collapse_metric_separates_good_and_bad_collapse():
@@ -73,26 +73,25 @@ def test_quick_campaign_analysis(quick, analysis):
     t = analysis.table
     families = dict(zip(*np.unique(t["family"].astype(str), return_counts=True), strict=True))
     assert families == {"main": 18, "damping": 4, "wall_mass": 2, "initial_void": 2}
-    # e_min by hand from the stored runs.
-    runs = read_runs(quick)
-    main = [r["attrs"] for r in runs.values()
-            if math.isclose(r["attrs"]["wall_mass_ratio"], 96)
-            and math.isclose(r["attrs"]["initial_void_ratio"], 1.72)
-            and abs(r["attrs"]["alpha_n"] - 0.248) < 1e-3]
-    es = np.array([a["sigma_c_mpa"] / math.sqrt(a["pressure_mpa"] * a["sigma_e_mpa"])
-                   for a in main])
-    low = [a["void_ratio"] for a, x in zip(main, es, strict=True) if x <= 10 * es.min()]
-    assert analysis.e_min["value"] == pytest.approx(np.mean(low), rel=1e-12)
-    # e_r is defined with e_max at each run's pressure; out-of-range e_r is flagged.
+    # e_r is defined with the joint fit's e_min and e_max at each run's pressure; e_r
+    # outside (0, 1) is an ordinary residual, not a reason to leave a run out.
     fit = analysis.e_max_fit
-    assert fit is not None
+    assert fit is not None and fit.e_min == analysis.master.values["e_min"]
     e_r = (t["void_ratio"] - fit.e_min) / (fit.e_max(t["pressure"]) - fit.e_min)
     np.testing.assert_allclose(t["e_r"], e_r, rtol=1e-12)
     main_rows = t["family"] == "main"
-    outside = main_rows & ~((e_r > 0) & (e_r < 1))
-    assert all("e_r_outside" in f for f in t["flags"][outside])
-    assert analysis.master is not None
+    reasons = {r for f in t["flags"] for r in f.split(",") if r}
+    assert reasons <= {"failed", "not_converged", "deformable", "outlier"}
     assert analysis.master.n_points == int(np.sum(main_rows & t["used"]))
+    # The model's e at each run is e_min + (e_max(p) - e_min) e_r(x).
+    x = scaling.collapse_variable(t["sigma_c"], t["pressure"], t["sigma_e"],
+                                  analysis.master.gamma)
+    model = fit.e_min + (fit.e_max(t["pressure"]) - fit.e_min) * scaling.master_curve_e_r(
+        analysis.master.curve(), x)
+    np.testing.assert_allclose(t["e_fit"], model, rtol=1e-12)
+    rows = main_rows & t["used"]
+    rms = np.sqrt(np.mean((t["void_ratio"][rows] - t["e_fit"][rows]) ** 2))
+    assert rms == pytest.approx(math.sqrt(analysis.master.loss), rel=1e-6)
 
 
 def test_e_max_law_invariant_to_reference_pressure(quick, analysis):
@@ -109,7 +108,10 @@ def test_fit_command_json(quick, tmp_path, capsys):
     assert cli.main(["fit", str(quick), "--json", str(out), "--include-unconverged",
                      "--bootstrap", "50"]) == 0
     fit = json.loads(out.read_text())
-    assert {"e_min", "e_max_law", "master_curve", "collapse"} <= set(fit)
+    assert {"e_min", "e_max_law", "master_curve", "collapse", "collapse_exponent",
+            "collapse_exponent_Z_plus", "collapse_exponent_Z_minus", "outliers"} <= set(fit)
+    for key in ("collapse_exponent", "collapse_exponent_Z_plus", "collapse_exponent_Z_minus"):
+        assert {"value", "ci_low", "ci_high"} <= set(fit[key])
     assert set(fit["e_max_law"]) >= {"delta_e", "C", "p_ref_mpa"}
     for key in ("A", "alpha", "beta", "eta_star_m", "s_m"):
         assert set(fit["master_curve"][key]) == {"value", "ci_low", "ci_high"}
@@ -126,6 +128,7 @@ def test_fit_command_json(quick, tmp_path, capsys):
 
 STEMS = {"series_e_Z", "e_vs_p", "e_vs_sigma_c_fixed_p", "e_vs_sigma_c_fixed_sigma_e",
          "e_vs_eta", "e_phi_vs_eta_star", "e_max_vs_p", "e_r_vs_eta_star", "s_vs_eta_star",
+         "e_r_vs_x", "s_vs_x",
          "damping_collapse", "wall_mass_series", "initial_void_series", "profiles",
          "Z_pm_vs_eta", "e_r_vs_Zminus_over_Z", "force_pdf", "beta_vs_eta", "force_network"}
 
@@ -173,10 +176,12 @@ def test_master_slope_is_the_derivative_of_the_curve():
     values = {"a": 0.3, "b": 2.0, "alpha": 0.4, "beta": 1.5}
     x, h = np.geomspace(1e-4, 10, 9), 1e-5
     e_r = scaling.master_curve_e_r
-    # eta* ~ sigma_e^-1/2: d/d ln sigma_e = -1/2 d/d ln eta*.
-    numeric = -0.5 * 0.7 * (e_r(values, x * np.exp(h)) - e_r(values, x * np.exp(-h))) / (2 * h)
-    np.testing.assert_allclose(scaling.master_slope_sigma_e(values, 0.7, x), numeric,
-                               rtol=1e-7)
+    # eta* ~ sigma_e^-1/2: d/d ln sigma_e = -1/2 d/d ln eta*; x = eta (p/sigma_e)^gamma
+    # gives -gamma d/d ln x.
+    for gamma, vals in ((0.5, values), (0.2, {**values, "gamma": 0.2})):
+        numeric = -gamma * 0.7 * (e_r(vals, x * np.exp(h)) - e_r(vals, x * np.exp(-h))) / (2 * h)
+        np.testing.assert_allclose(scaling.master_slope_sigma_e(vals, 0.7, x), numeric,
+                                   rtol=1e-7)
 
 
 def test_sigma_e_slopes_are_neighbour_differences():
@@ -197,17 +202,34 @@ def test_sigma_e_slopes_are_neighbour_differences():
 
 
 def test_merged_master_curve_reports_one_law():
-    params = np.array([math.log(3.0), math.log(1.0), 0.8, -40.0])  # beta = alpha + e^-40
-    values = scaling.derived(params)
-    assert all(math.isnan(v) for v in values.values())
+    # e_min, ln Delta_e, C, ln a, ln b, alpha, v, gamma: beta = alpha + e^-40.
+    params = np.array([0.6, math.log(0.7), 0.0, math.log(3.0), math.log(1.0), 0.8, -40.0, 0.5])
+    values = scaling._uncentre(params, 0.0)
+    assert all(math.isnan(values[k]) for k in scaling.MASTER_KEYS)
     fit = scaling.MasterFit(params, values, dict.fromkeys(values, (math.nan, math.nan)),
                             0.1, 0.9, np.zeros(3), 0.0, 3)
     law = fit.to_json()["single_power_law"]
     assert law["exponent"] == 0.8 and law["amplitude"] == pytest.approx(4.0)
     assert fit.merged and fit.curve() == {"a": law["amplitude"], "b": 0.0, "alpha": 0.8,
-                                          "beta": 0.8}
+                                          "beta": 0.8, "gamma": 0.5}
     # The one law is the optimum's own two laws summed: slopes drawn from either agree.
     x = np.geomspace(1e-4, 1.0, 7)
     optimum = {"a": 3.0, "b": 1.0, "alpha": 0.8, "beta": 0.8 + math.exp(-40.0)}
     np.testing.assert_allclose(scaling.master_slope_sigma_e(fit.curve(), 0.5, x),
                                scaling.master_slope_sigma_e(optimum, 0.5, x), rtol=1e-12)
+
+
+def test_fit_output_leads_with_flags_and_suggests_unconverged(tmp_path, capsys):
+    from . import campaigns
+
+    runs = campaigns.runs_for(campaigns.TRUTHS["a"], np.random.default_rng(4),
+                              sigma_c=campaigns.SIGMA_C[::3], sigma_e=campaigns.SIGMA_E[::2])
+    for run in list(runs.values())[::2]:
+        run["attrs"]["converged"] = False
+    path = tmp_path / "c.h5"
+    campaigns.write(path, runs)
+    assert cli.main(["fit", str(path), "--bootstrap", "20"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith(f"{len(runs)} runs") and "not_converged 30" in lines[0]
+    assert "--include-unconverged" in lines[1]
+    assert not any("nan" in line for line in lines)

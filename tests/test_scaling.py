@@ -1,107 +1,200 @@
-"""The scaling fits on synthetic data drawn from the laws themselves: recovery of known
-parameters, one optimum from several starts, p_Delta invariance and bootstrap coverage."""
+"""The joint fit (SPEC 6) on synthetic campaign files built like a real campaign: the
+Table-1 grid, e from a known joint model plus additive noise of 0.01 in e (this project's
+seed-to-seed scatter is about 2 % of e), fitted through `jaxcompact fit`.
+
+The default run checks one parameter set (with one gross outlier planted) and the
+invariances; JAXCOMPACT_FULL_FIT=1 adds the other sets (one with gamma = 0) and a coverage
+study of the intervals over 20 campaigns (a few minutes on two cores)."""
 
 from __future__ import annotations
+
+import json
+import math
+import os
 
 import numpy as np
 import pytest
 
-from jaxcompact.scaling import fit_e_max, fit_master_curve
+from jaxcompact import cli, scaling
+
+from . import campaigns
+
+FULL = pytest.mark.skipif(not os.environ.get("JAXCOMPACT_FULL_FIT"),
+                          reason="set JAXCOMPACT_FULL_FIT=1 for every parameter set and the "
+                                 "coverage study")
 
 
-def synthetic(rng, n=40, noise=0.05):
-    alpha, beta = rng.uniform(0.2, 0.6), rng.uniform(1.0, 2.0)
-    eta_m, s_m = 10 ** rng.uniform(-2, 0), 10 ** rng.uniform(-0.5, 0.5)
-    big_a = 1 / (2 * s_m)
-    a, b = big_a * eta_m**-alpha, big_a * eta_m**-beta
-    x = np.geomspace(1e-5, 1e2, n)
-    s = np.exp(noise * rng.standard_normal(n)) / (a * x**alpha + b * x**beta)
-    return x, s, {"alpha": alpha, "beta": beta, "eta_star_m": eta_m, "s_m": s_m}
+def _fit_json(tmp_path, runs, *extra):
+    path, out = tmp_path / "campaign.h5", tmp_path / "fit.json"
+    campaigns.write(path, runs)
+    assert cli.main(["fit", str(path), "--json", str(out), *extra]) == 0
+    return json.loads(out.read_text())
 
 
-@pytest.mark.parametrize("seed", [1, 2, 3, 4])
-def test_master_curve_recovers_known_parameters(seed):
-    rng = np.random.default_rng(seed)
-    x, s, truth = synthetic(rng)
-    fit = fit_master_curve(x, s, bootstrap=200, seed=seed)
-    assert fit.start_spread < 1e-10  # every start reached the same optimum
-    assert fit.r2 > 0.99
-    assert abs(fit.values["alpha"] - truth["alpha"]) < 0.03
-    assert abs(fit.values["beta"] - truth["beta"]) < 0.05
-    assert fit.values["eta_star_m"] == pytest.approx(truth["eta_star_m"], rel=0.15)
-    assert fit.values["s_m"] == pytest.approx(truth["s_m"], rel=0.15)
-    # The pinning: A = 1/(2 s_m), and the curve passes through (eta*_m, s_m).
-    assert fit.values["A"] == pytest.approx(1 / (2 * fit.values["s_m"]))
-    v = fit.values
+def _check_recovery(fit, truth):
+    m, gamma = fit["master_curve"], fit["collapse_exponent"]
+    assert m["alpha"]["value"] == pytest.approx(truth["alpha"], rel=0.15)
+    assert m["beta"]["value"] == pytest.approx(truth["beta"], rel=0.15)
+    assert abs(gamma["value"] - truth["gamma"]) < 0.1
+    # The fitted e_r curve against the true one at every grid point.
+    sc, p, se = campaigns.grid()
+    x = scaling.collapse_variable(sc, p, se, gamma["value"])
+    fitted = scaling.master_curve_e_r({k: m[k] if k in "ab" else m[k]["value"]
+                                       for k in ("a", "b", "alpha", "beta")}, x)
+    assert np.max(np.abs(fitted - campaigns.true_e_r(truth, sc, p, se))) < 0.03
+    # Intervals that cover the truth.  Five 90 % intervals would all cover only in about 60 %
+    # of campaigns, so a single campaign is held to its 99 % intervals (all five cover in
+    # about 95 %); the 90 % level itself is checked by the coverage study.
+    for entry, value in ((m["alpha"], truth["alpha"]), (m["beta"], truth["beta"]),
+                         (gamma, truth["gamma"]), (fit["e_min"], truth["e_min"]),
+                         (fit["e_max_law"]["C"], truth["C"])):
+        assert entry["ci_low"] <= value <= entry["ci_high"], (entry, value)
+
+
+@pytest.fixture(scope="module")
+def set_a(tmp_path_factory):
+    """Parameter set a with one run pushed 0.3 above its true e."""
+    runs = campaigns.runs_for(campaigns.TRUTHS["a"], np.random.default_rng(1))
+    bad = sorted(runs)[100]
+    runs[bad]["attrs"]["void_ratio"] += 0.3
+    tmp = tmp_path_factory.mktemp("set_a")
+    return runs, bad, tmp
+
+
+def test_fit_command_recovers_a_noisy_campaign(set_a, capsys):
+    runs, bad, tmp = set_a
+    fit = _fit_json(tmp, runs, "--bootstrap", "200", "--level", "0.99")
+    printed = capsys.readouterr().out
+    _check_recovery(fit, campaigns.TRUTHS["a"])
+    # The output contract.
+    for key in ("A", "alpha", "beta", "eta_star_m", "s_m"):
+        assert set(fit["master_curve"][key]) == {"value", "ci_low", "ci_high"}
+    assert set(fit["e_max_law"]) >= {"delta_e", "C", "p_ref_mpa"}
+    assert {"value", "ci_low", "ci_high"} <= set(fit["e_min"])
+    # The planted outlier, and only a handful of others at 4 robust sd, is flagged, named
+    # in the JSON and first in the output.
+    flagged = [o["run_id"] for o in fit["outliers"]]
+    assert bad in flagged and len(flagged) <= 3
+    assert fit["flag_counts"]["outlier"] == len(flagged)
+    assert printed.splitlines()[0].startswith(f"{len(runs)} runs")
+    assert f"outlier {bad}" in printed and "nan (n = 0)" not in printed
+    # Z+ and Z- were drawn as steps in eta alone: their own collapse exponents say so.
+    for key in ("collapse_exponent_Z_plus", "collapse_exponent_Z_minus"):
+        entry = fit[key]
+        assert abs(entry["value"]) < 0.1 and entry["ci_low"] <= 0 <= entry["ci_high"]
+    assert fit["master_curve"]["n_points"] == fit["n_used"]
+
+
+def test_fixed_gamma_is_spec_form_and_p_ref_does_not_matter(set_a):
+    runs = set_a[0]
+    one = scaling.analyse(runs, bootstrap=20, gamma=0.5)
+    other = scaling.analyse(runs, bootstrap=20, gamma=0.5, p_ref_mpa=0.1)
+    assert one.master.gamma == 0.5 and one.master.gamma_fixed
+    # gamma = 1/2: the collapse variable is eta* itself, and the curve passes through the
+    # pinned crossover (eta*_m, s_m) with A = 1/(2 s_m).
+    t = one.table
+    np.testing.assert_allclose(t["x"], t["eta_star"], rtol=1e-12)
+    v = one.master.values
+    assert v["A"] == pytest.approx(1 / (2 * v["s_m"]))
     s_at_m = 1 / (v["a"] * v["eta_star_m"] ** v["alpha"] + v["b"] * v["eta_star_m"] ** v["beta"])
     assert s_at_m == pytest.approx(v["s_m"], rel=1e-9)
+    # The e_max curve does not depend on p_Delta; Delta_e trades off as the law says.
+    p = np.geomspace(0.01, 1.0, 7)
+    np.testing.assert_allclose(other.e_max_fit.e_max(p), one.e_max_fit.e_max(p), rtol=1e-6)
+    assert other.e_max_fit.C == pytest.approx(one.e_max_fit.C, rel=1e-5)
+    law = one.e_max_fit
+    assert other.e_max_fit.delta_e == pytest.approx(
+        law.delta_e / (1 + law.C * law.delta_e * math.log(0.1 / 0.01)), rel=1e-5)
 
 
-def test_bootstrap_intervals_cover_the_truth_at_about_their_level():
-    rng = np.random.default_rng(7)
-    hits, widths, trials = 0, [], 20
-    for k in range(trials):
-        x, s, truth = synthetic(rng, n=30, noise=0.08)
-        fit = fit_master_curve(x, s, bootstrap=100, starts=4, seed=k)
-        lo, hi = fit.ci["alpha"]
-        hits += lo <= truth["alpha"] <= hi
-        widths.append(hi - lo)
-    # Nominal 90 %: 20 trials give 18 on average; 15 or fewer would mean intervals too
-    # narrow (binomial probability 4 %), and the widths must be informative.
-    assert hits >= 16
-    assert np.mean(widths) < 0.1
+def test_chunked_refits_equal_each_fit_alone(set_a):
+    # Bootstrap rows are fitted in fixed-size compiled chunks; each must be the fit it
+    # would be alone (a vmapped L-BFGS once ran for ever on some batches).
+    runs = set_a[0]
+    t = scaling.campaign_table(runs)
+    data = scaling._data(t["sigma_c"], t["pressure"], t["sigma_e"], t["void_ratio"],
+                         np.ones(len(runs)), 0.01)
+    rng = np.random.default_rng(0)
+    x0 = scaling._e_starts(data, 3, rng, None, True)
+    weights = rng.multinomial(len(runs), np.full(len(runs), 1 / len(runs)), size=3) * 1.0
+    fixed = np.zeros(len(scaling.E_NAMES), bool)
+    together, _ = scaling._fit_rows("e", x0, weights, fixed, data, 400)
+    alone = np.vstack([scaling._fit_rows("e", x0[k:k + 1], weights[k:k + 1], fixed, data,
+                                         400)[0] for k in range(3)])
+    np.testing.assert_allclose(together, alone, rtol=1e-9, atol=1e-12)
 
 
-def test_e_max_law_does_not_depend_on_the_reference_pressure():
+def test_replicate_weights():
+    keys = ["a", "a", "b", "b", "b", "c"]
+    y = np.array([1.0, 1.2, 2.0, 2.0, 2.3, 5.0])
+    w = scaling.replicate_weights(keys, y)
+    var_a, var_b = np.var(y[:2], ddof=1), np.var(y[2:5], ddof=1)
+    pooled = (1 * var_a + 2 * var_b) / 3
+    dof = scaling.REPLICATE_PRIOR_DOF
+    expect_a = pooled / ((var_a + dof * pooled) / (1 + dof))
+    expect_b = pooled / ((2 * var_b + dof * pooled) / (2 + dof))
+    np.testing.assert_allclose(w, [expect_a] * 2 + [expect_b] * 3 + [1.0])
+    assert w[2] < w[0]  # b, the noisier point, weighs less
+    np.testing.assert_array_equal(scaling.replicate_weights(["a", "b", "c"], y[:3]), 1.0)
+
+
+def test_robust_outliers():
     rng = np.random.default_rng(3)
-    p = np.array([0.01, 0.05, 0.1, 0.5, 1.0])
-    e_min = 0.55
-    truth = e_min + 0.9 / (1 + 0.4 * 0.9 * np.log(p / 0.01))
-    noisy = truth + 0.005 * rng.standard_normal(len(p))
-    fits = [fit_e_max(p, noisy, e_min, p_ref) for p_ref in (0.01, 0.1, 1.0)]
-    grid = np.geomspace(0.01, 1.0, 20)
-    for other in fits[1:]:
-        np.testing.assert_allclose(other.e_max(grid), fits[0].e_max(grid), rtol=1e-8)
-        assert other.C == pytest.approx(fits[0].C, rel=1e-6)
-        # Delta_e trades off with p_ref exactly as the law says.
-        expected = fits[0].delta_e / (1 + fits[0].C * fits[0].delta_e
-                                      * np.log(other.p_ref_mpa / 0.01))
-        assert other.delta_e == pytest.approx(expected, rel=1e-6)
-    assert fits[0].delta_e == pytest.approx(0.9, abs=0.05)
+    r = 0.01 * rng.standard_normal(300)
+    r[[5, 17]] = [0.2, -0.15]
+    flagged, z = scaling.robust_outliers(r, np.ones(300), 4.0)
+    assert set(np.flatnonzero(flagged)) == {5, 17}
+    assert z[5] == pytest.approx(20, rel=0.15)
+    # A weight (1/variance) of 1/4 halves the scaled residual.
+    w = np.ones(300)
+    w[5] = 1 / 400
+    assert not scaling.robust_outliers(r, w, 4.0)[0][5]
 
 
-def test_two_plateau_e_max_fit_is_the_exact_solution():
-    # Two plateaus of a real campaign fix (Delta_e, C) exactly; L-BFGS used to reach zero
-    # loss and then wander off to Delta_e = 1e-10, C = -5.6 with a loss of 0.5.
-    p, e_min = np.array([0.05, 0.1]), 0.9385826218712381
-    e_max = np.array([1.6474376622359193, 1.6521522332362135])
-    lp, inv = np.log(p / 0.01), 1.0 / (e_max - e_min)
-    c = (inv[1] - inv[0]) / (lp[1] - lp[0])  # 1/(e_max - e_min) = 1/Delta_e + C ln(p/p_ref)
-    fit = fit_e_max(p, e_max, e_min)
-    assert fit.delta_e == pytest.approx(1.0 / (inv[0] - c * lp[0]), rel=1e-9)
-    assert fit.C == pytest.approx(c, rel=1e-6)
-    assert fit.loss < 1e-20
+def test_measure_bulk_through_the_cli(tmp_path, capsys):
+    truth = campaigns.TRUTHS["a"]
+    runs = campaigns.runs_for(truth, np.random.default_rng(5), bulk=True)
+    box = _fit_json(tmp_path, runs, "--bootstrap", "20")
+    bulk = _fit_json(tmp_path, runs, "--bootstrap", "20", "--measure", "bulk")
+    assert bulk["settings"]["measure"] == "bulk"
+    # The bulk attributes are e - 0.1: the same curve 0.1 lower.
+    assert bulk["e_min"]["value"] == pytest.approx(box["e_min"]["value"] - 0.1, abs=1e-6)
+    assert bulk["collapse_exponent"]["value"] == pytest.approx(
+        box["collapse_exponent"]["value"], abs=1e-6)
+    for run in runs.values():
+        del run["attrs"]["bulk_Z_minus"]
+    path = tmp_path / "nobulk.h5"
+    campaigns.write(path, runs)
+    capsys.readouterr()
+    for command in (["fit", str(path)], ["figures", str(path), "--out", str(tmp_path)]):
+        assert cli.main([*command, "--measure", "bulk"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and "'bulk_Z_minus'" in err
 
 
-def test_e_max_bootstrap_fits_each_draw_as_it_would_be_fitted_alone():
-    # Three plateaus from the reduced campaign; 100 draws of them once left a vmapped
-    # L-BFGS line search running for ever. Now each draw is fitted on its own.
-    from jaxcompact.scaling import _e_max_ci, _e_max_fitter, _e_max_start
+@FULL
+@pytest.mark.parametrize("name", ["b", "c", "eta"])
+def test_fit_command_recovers_every_parameter_set(name, tmp_path):
+    truth = campaigns.TRUTHS[name]
+    runs = campaigns.runs_for(truth, np.random.default_rng(2))
+    _check_recovery(_fit_json(tmp_path, runs, "--bootstrap", "200", "--level", "0.99"), truth)
 
-    plateaus = {"pressure": np.array([0.05, 0.1, 1.0]),
-                "e_max": np.array([1.64373747, 1.66138562, 1.61463175]),
-                "error": np.array([0.01260312, 0.00963711, 0.00576351])}
-    e_min, level = 0.9385826218712381, 0.9
-    ci = _e_max_ci(plateaus, e_min, 0.01, bootstrap=100, level=level, seed=0)
-    point = fit_e_max(plateaus["pressure"], plateaus["e_max"], e_min)
-    assert ci["delta_e"][0] < point.delta_e < ci["delta_e"][1]
-    assert ci["C"][0] < point.C < ci["C"][1]
-    lp = np.log(plateaus["pressure"] / 0.01)
-    draws = plateaus["e_max"] - e_min + plateaus["error"] * np.random.default_rng(
-        0).standard_normal((100, 3))
-    x0 = np.array([_e_max_start(lp, d) for d in draws])
-    single, mapped = _e_max_fitter(500)
-    together, _ = mapped(x0, lp, draws)
-    alone = np.array([np.asarray(single(x, lp, d)[0])
-                      for x, d in zip(x0, draws, strict=True)])
-    np.testing.assert_allclose(np.asarray(together), alone, rtol=1e-9, atol=1e-12)
+
+@FULL
+def test_intervals_cover_the_truth_at_about_their_level():
+    rng = np.random.default_rng(7)
+    trials, hits = 20, {"alpha": 0, "beta": 0, "gamma": 0}
+    for k in range(trials):
+        truth = dict(alpha=rng.uniform(0.5, 1.0), beta=rng.uniform(1.5, 3.0),
+                     x_m=10 ** rng.uniform(-2, -1), s_m=10 ** rng.uniform(-0.3, 0.3),
+                     C=rng.uniform(0, 0.4), delta_e=rng.uniform(0.6, 0.9),
+                     e_min=rng.uniform(0.5, 0.7), gamma=rng.choice([0.0, 0.5]))
+        if truth["gamma"] == 0.0:
+            truth["x_m"] *= 100  # the same place on the grid in eta as in eta*
+        a = scaling.analyse(campaigns.runs_for(truth, rng), bootstrap=100, seed=k)
+        for key in hits:
+            lo, hi = a.master.ci[key]
+            hits[key] += lo <= truth[key] <= hi
+    # Nominal 90 %: 20 trials give 18 on average; 14 or fewer happens with probability
+    # 1 % for a calibrated interval.
+    assert min(hits.values()) >= 15, hits
