@@ -242,12 +242,17 @@ def derived(params) -> dict[str, float]:
     return {k: float(x) for k, x in out.items()}
 
 
-def _uncentre(p, centre: float) -> dict[str, float]:
-    """Reported values of an e-model parameter vector (ln x centred on `centre`)."""
+def _uncentre(p, centre: float, log_p_shift: float = 0.0) -> dict[str, float]:
+    """Reported values of an e-model parameter vector (ln x centred on `centre`; Delta_e
+    fitted at a reference pressure ln(p_Delta) - log_p_shift, reported at p_Delta)."""
     e_min, log_delta, c, log_a, log_b, alpha, v, gamma = (float(x) for x in p)
     beta = alpha + math.exp(v) if v < 700 else math.inf
     raw = (log_a - alpha * gamma * centre, log_b - beta * gamma * centre, alpha, v)
-    out = {"e_min": e_min, "delta_e": math.exp(log_delta), "C": c, "gamma": gamma,
+    delta = math.exp(log_delta)
+    with np.errstate(all="ignore"):
+        # 1/(e_max - e_min) is linear in ln p with slope C: the same law at p_Delta.
+        delta = float(np.float64(delta) / (1.0 + c * delta * log_p_shift))
+    out = {"e_min": e_min, "delta_e": delta, "C": c, "gamma": gamma,
            "log_a": raw[0], "log_b": raw[1], "v": v}
     out.update(derived(raw))
     return out
@@ -311,7 +316,7 @@ def _fit_rows(model, x0, weights, fixed, data: _Data, iterations):
     return np.concatenate(params)[:rows], np.concatenate(losses)[:rows]
 
 
-def _e_starts(data: _Data, count: int, rng, gamma: float | None, c_free: bool) -> np.ndarray:
+def _e_starts(data: _Data, count: int, rng, gamma: float | None) -> np.ndarray:
     """Starts spread over gamma (unless fixed) and the exponents; plateaus from the data."""
     y = data.y
     lo, hi = np.percentile(y, 3), np.percentile(y, 97)
@@ -387,7 +392,12 @@ def _fit_core(model, data: _Data, starts: np.ndarray, fixed: np.ndarray, bootstr
             # out can move the best basin.
             optimum, loss, spread, _ = best_of(np.vstack([optimum[None], ends]), w)
             residuals = data.y - predict(optimum)
-    counts = rng.multinomial(n, np.full(n, 1.0 / n), size=bootstrap) * w
+    kept = w > 0  # resample the runs of the final fit, outliers staying out
+    counts = np.zeros((bootstrap, n))
+    counts[:, kept] = rng.multinomial(int(np.sum(kept)), np.full(int(np.sum(kept)),
+                                                                 1.0 / np.sum(kept)),
+                                      size=bootstrap)
+    counts *= w
     boot, _ = _fit_rows(model, np.tile(optimum, (bootstrap, 1)), counts, fixed, data,
                         iterations)
     boot = boot[np.all(np.isfinite(boot), axis=1)]
@@ -507,16 +517,20 @@ def fit_joint(sigma_c, pressure, sigma_e, void_ratio, weights=None, p_ref_mpa: f
     if n < 12:
         raise ValueError(f"the joint model has 8 parameters; {n} runs are too few")
     w = np.ones(n) if weights is None else np.asarray(weights, np.float64)
-    data = _data(sigma_c, pressure, sigma_e, void_ratio, w, p_ref_mpa)
+    # Fitted at the runs' geometric-mean pressure and reported at p_ref_mpa, so the fit
+    # itself (starts, path, optimum) cannot depend on the choice of p_Delta.
+    p_fit = float(np.exp(np.mean(np.log(np.asarray(pressure, np.float64)))))
+    shift = math.log(p_ref_mpa / p_fit)
+    data = _data(sigma_c, pressure, sigma_e, void_ratio, w, p_fit)
     c_free = len(np.unique(np.round(np.asarray(pressure, np.float64), 12))) > 1
     fixed = np.zeros(len(E_NAMES), bool)
     fixed[E_NAMES.index("C")] = not c_free
     fixed[E_NAMES.index("gamma")] = gamma is not None
     rng = np.random.default_rng(seed)
-    core = _fit_core("e", data, _e_starts(data, starts, rng, gamma, c_free), fixed,
+    core = _fit_core("e", data, _e_starts(data, starts, rng, gamma), fixed,
                      bootstrap, seed, iterations, outlier_k)
-    values = _uncentre(core.params, data.centre)
-    samples = [_uncentre(p, data.centre) for p in core.boot]
+    values = _uncentre(core.params, data.centre, shift)
+    samples = [_uncentre(p, data.centre, shift) for p in core.boot]
     keys = ("e_min", "delta_e", "C", "gamma") + MASTER_KEYS
     ci = _percentiles(samples, keys, level)
     kept = core.weights > 0

@@ -14,11 +14,14 @@ PRESSURE = np.array([0.01, 0.05, 0.1, 0.5, 1.0])
 SIGMA_E = np.geomspace(5e2, 2e5, 5)
 
 # alpha in 0.5-1, beta in 1.5-3, crossover x_m (eta*_m) in 0.01-0.1, C in 0-0.4; the last
-# set has gamma = 0 (e depends on eta alone), its crossover in eta.
+# set has gamma = 0 (e depends on eta alone), its crossover in eta.  alpha is pinned only by
+# the rise of e below the crossover, e_r(x_m) = 1/(1 + s_m): at s_m = 2 with alpha = 0.9
+# that rise is a few times the noise and alpha's scatter between noise draws is about 10 %,
+# so these sets keep s_m between 0.5 and 1.
 TRUTHS = {
     "a": dict(alpha=0.6, beta=2.0, x_m=0.03, s_m=1.0, C=0.2, delta_e=0.7, e_min=0.6,
               gamma=0.5),
-    "b": dict(alpha=0.9, beta=2.8, x_m=0.08, s_m=2.0, C=0.4, delta_e=0.9, e_min=0.5,
+    "b": dict(alpha=0.9, beta=2.8, x_m=0.08, s_m=1.0, C=0.4, delta_e=0.9, e_min=0.5,
               gamma=0.5),
     "c": dict(alpha=0.5, beta=1.6, x_m=0.012, s_m=0.5, C=0.0, delta_e=0.6, e_min=0.7,
               gamma=0.5),

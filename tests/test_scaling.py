@@ -115,7 +115,7 @@ def test_chunked_refits_equal_each_fit_alone(set_a):
     data = scaling._data(t["sigma_c"], t["pressure"], t["sigma_e"], t["void_ratio"],
                          np.ones(len(runs)), 0.01)
     rng = np.random.default_rng(0)
-    x0 = scaling._e_starts(data, 3, rng, None, True)
+    x0 = scaling._e_starts(data, 3, rng, None)
     weights = rng.multinomial(len(runs), np.full(len(runs), 1 / len(runs)), size=3) * 1.0
     fixed = np.zeros(len(scaling.E_NAMES), bool)
     together, _ = scaling._fit_rows("e", x0, weights, fixed, data, 400)
