@@ -230,13 +230,13 @@ def _analyse(args):
     from .store import read_runs
 
     if args.bootstrap < 20:
-        raise SceneError("--bootstrap", f"must be >= 20, got {args.bootstrap}")
+        raise InputError("--bootstrap", f"must be >= 20, got {args.bootstrap}")
     if not args.p_ref > 0:
-        raise SceneError("--p-ref", f"must be a positive pressure in MPa, got {args.p_ref}")
+        raise InputError("--p-ref", f"must be a positive pressure in MPa, got {args.p_ref}")
     if not 0 < args.level < 1:
-        raise SceneError("--level", f"must be in (0, 1), got {args.level}")
+        raise InputError("--level", f"must be in (0, 1), got {args.level}")
     if args.gamma is not None and not math.isfinite(args.gamma):
-        raise SceneError("--gamma", f"must be a finite number, got {args.gamma}")
+        raise InputError("--gamma", f"must be a finite number, got {args.gamma}")
     runs = read_runs(args.file)
     if not runs:
         raise ValueError(f"{args.file} holds no runs")

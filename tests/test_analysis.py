@@ -123,7 +123,10 @@ def test_fit_command_json(quick, tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "e_min" in printed and "collapse" in printed
     assert cli.main(["fit", str(tmp_path / "missing.h5")]) == 2
+    capsys.readouterr()
     assert cli.main(["fit", str(quick), "--bootstrap", "3"]) == 2
+    err = capsys.readouterr().err
+    assert "--bootstrap: must be >= 20" in err and "scene key" not in err
 
 
 STEMS = {"series_e_Z", "e_vs_p", "e_vs_sigma_c_fixed_p", "e_vs_sigma_c_fixed_sigma_e",
