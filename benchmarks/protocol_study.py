@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -153,6 +154,8 @@ def main(argv=None) -> int:
     parser.add_argument("--measure", choices=("box", "bulk"), default="box")
     parser.add_argument("--bootstrap", type=int, default=100)
     args = parser.parse_args(argv)
+    # A bootstrap resample often repeats a run: its local fits are then exactly determined.
+    warnings.filterwarnings("ignore", message="Polyfit may be poorly conditioned")
     rows = load(args.files, args.measure)
     groups: dict[tuple, list] = {}
     for row in rows:
