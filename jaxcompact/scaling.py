@@ -260,8 +260,11 @@ def _uncentre(p, centre: float, log_p_shift: float = 0.0) -> dict[str, float]:
 
 def _uncentre_z(p, centre: float) -> dict[str, float]:
     z_low, z_high, k, log_x0, gamma = (float(x) for x in p)
-    return {"Z_low": z_low, "Z_high": z_high, "k": k, "x_0": math.exp(log_x0 + gamma * centre),
-            "gamma": gamma}
+    # A bootstrap resample that leaves the step's position unbounded drives log x_0 past
+    # what a float holds: its x_0 is then inf (an open interval), not an error.
+    with np.errstate(over="ignore"):
+        x_0 = float(np.exp(np.float64(log_x0 + gamma * centre)))
+    return {"Z_low": z_low, "Z_high": z_high, "k": k, "x_0": x_0, "gamma": gamma}
 
 
 def _percentiles(samples: list[dict[str, float]], keys, level: float):

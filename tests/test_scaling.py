@@ -198,3 +198,12 @@ def test_intervals_cover_the_truth_at_about_their_level():
     # Nominal 90 %: 20 trials give 18 on average; 14 or fewer happens with probability
     # 1 % for a calibrated interval.
     assert min(hits.values()) >= 15, hits
+
+
+def test_an_unbounded_z_step_position_is_inf_not_an_error():
+    """A bootstrap resample can push the logistic step of Z past any x: x_0 overflows."""
+    from jaxcompact.scaling import _uncentre_z
+
+    out = _uncentre_z([1.0, 2.0, 3.0, 800.0, 0.5], 2.0)
+    assert out["x_0"] == math.inf and out["gamma"] == 0.5
+    assert _uncentre_z([1.0, 2.0, 3.0, 1.0, 0.5], 2.0)["x_0"] == pytest.approx(math.exp(2.0))
