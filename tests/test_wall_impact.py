@@ -107,9 +107,10 @@ def test_restitution_without_adhesion_equals_nominal():
     for phase in np.arange(8) / 8:
         gap0 = GAP0 + phase * v0 * DT
         steps = int((gap0 / v0 + outcome["exit_time"]) / DT) + 100
-        _, gaps, speeds, _ = impact(v0, 0.0, ALPHA, steps, gap0=gap0)
-        assert gaps[-1] > 0
-        ratios.append(speeds[-1] / v0)
+        _, _, _, sim = impact(v0, 0.0, ALPHA, 1, gap0=gap0)
+        sim.advance_steps(steps - 1)  # one call: only the exit matters here
+        assert float(sim.state.positions[0, 0]) > 0.5
+        ratios.append(float(sim.state.velocities[0, 0]) / v0)
     assert np.mean(ratios) == pytest.approx(math.sqrt(0.2), rel=5e-3)
 
 
