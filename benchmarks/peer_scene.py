@@ -55,6 +55,9 @@ def scene_keys(n: int, dtype: str) -> dict:
         alpha_n=ETA_N / (2.0 * math.sqrt(KN)), kt_over_kn=1.5, walls="fixed", stop_ratio=0.0,
         max_steps=10**9, dt_factor=DT * math.sqrt(KN) / (math.pi / math.sqrt(2.0)),
         skin=0.1, dtype=dtype, wall_adhesion=False,
+        # The peers' scheme: damping with the particle mass as written above, at the
+        # half-step velocity (nve/sphere).
+        pair_damping_mass="particle", damping_velocity="half_step",
     )
 
 
