@@ -158,4 +158,5 @@ def test_half_step_damping_is_first_order():
     same damped contact halving dt only halves its error."""
     coarse = _adhered_oscillation_error(0.1, damping_velocity="half_step")
     fine = _adhered_oscillation_error(0.05, damping_velocity="half_step")
-    assert 1.6 < coarse / fine < 2.5
+    ratio = coarse / fine
+    assert ratio > 1.6 and ratio < 2.5  # first order gives 2
