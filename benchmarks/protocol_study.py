@@ -2,7 +2,7 @@
 (SPEC section 7) that decide between them.
 
     python benchmarks/protocol_study.py data/protocol_study.h5 [data/table1_cpu.h5 ...]
-        [--measure box|bulk] [--markdown]
+        [--measure box|bulk] [--bootstrap K]   (prints a markdown table)
 
 Runs are grouped by the scene keys that define a protocol (wall adhesion, wall friction,
 wall mass, the agitation, the pair damping mass) and, when several files are given, by
