@@ -767,6 +767,14 @@ def analyse(runs: dict, p_ref_mpa: float = 0.01, include_unconverged: bool = Fal
         if master.merged:
             notes.append("master curve: the two power laws merged (one law fits these "
                          "data), so the crossover is undefined")
+        # A percentile interval need not hold the estimate: when every resample lands on
+        # one side, these runs do not pin the parameter (a ridge of equal fits), and the
+        # interval alone would read as a confident shift.
+        astray = [k for k, (lo, hi) in master.ci.items()
+                  if np.isfinite(lo) and np.isfinite(hi) and not lo <= v[k] <= hi]
+        if astray:
+            notes.append(f"bootstrap: the interval of {', '.join(astray)} excludes the "
+                         "estimate; these runs do not determine it")
         if gamma is None and len(np.unique(t["sigma_e"][rows])) < 2:
             notes.append("collapse exponent: the runs span one sigma_e, so gamma only trades "
                          "off with the amplitudes")

@@ -117,7 +117,12 @@ def test_fit_command_json(quick, tmp_path, capsys):
         assert set(fit["master_curve"][key]) == {"value", "ci_low", "ci_high"}
     for key in ("delta_e", "C"):
         entry = fit["e_max_law"][key]
-        assert entry["ci_low"] <= entry["value"] <= entry["ci_high"]
+        assert entry["ci_low"] <= entry["ci_high"]
+        # A percentile interval may miss the estimate on these few runs (it did on one
+        # machine's quick campaign); then the fit must say so.
+        if not entry["ci_low"] <= entry["value"] <= entry["ci_high"]:
+            assert any(key in note and "excludes the estimate" in note
+                       for note in fit["notes"]), fit["notes"]
     assert fit["collapse"]["void_ratio_vs_eta_star"]["n"] >= 5
     assert "damping_void_ratio_vs_alpha_n_eta_star" in fit["collapse"]
     printed = capsys.readouterr().out
