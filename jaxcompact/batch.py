@@ -46,8 +46,11 @@ def shape_key(scene: Scene) -> tuple:
     if scene.initial_state:
         import h5py
 
+        from .simulation import state_group
+
         with h5py.File(scene.initial_state, "r") as fh:
-            box = tuple(np.round(np.asarray(fh.attrs["box_m"]) / scene.diameter_m, 9))
+            _, box_m = state_group(fh, scene.initial_state)
+            box = tuple(np.round(box_m / scene.diameter_m, 9))
     else:
         box = tuple(np.round(packing.box_for(scene.n_particles, scene.initial_void_ratio), 9))
     return (scene.n_particles, scene.dtype, Physics.for_scene(scene), box, scene.skin,
@@ -143,7 +146,7 @@ class Batch:
 
     # --- building members -------------------------------------------------------------
     def _new_member(self, scene: Scene) -> Member:
-        from .neighbors import empty_history
+        from .neighbors import remap_history
         from .simulation import initial_configuration
 
         config = initial_configuration(scene)
@@ -162,11 +165,11 @@ class Batch:
         if fresh.did_buffer_overflow:
             self._reallocate(extra=[positions])
             fresh = _update_list(self.template, positions)
-        compaction.neighbors = fresh
         if compaction.state.history is not None:
-            # A new member has no springs yet; only the width of its list changes.
-            compaction.state = compaction.state._replace(
-                history=empty_history(fresh.idx, compaction.state.history.dtype))
+            # Only the width of its list changes; a restarted member's springs follow.
+            compaction.state = compaction.state._replace(history=remap_history(
+                compaction.neighbors.idx, fresh.idx, compaction.state.history))
+        compaction.neighbors = fresh
         self._place_walls(compaction)
         return Member(scene, compaction, time.perf_counter())
 

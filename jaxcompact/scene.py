@@ -107,7 +107,8 @@ KEYS: dict[str, tuple[type | tuple[type, ...], Any, str]] = {
     "diameter_m": ((int, float), 1.0e-4, "particle diameter d [m] (> 0)"),
     "density_kg_m3": ((int, float), 2500.0, "particle density rho [kg/m^3] (> 0)"),
     "walls": (str, "pressure", '"pressure" (walls pushed by p S) or "fixed" (walls never move)'),
-    "initial_state": (str, "", "HDF5 file with positions, velocities, optional spins, attr box_m"),
+    "initial_state": (str, "", "HDF5 file with positions, velocities, optional spins, attr "
+                      "box_m; or a run file of one run, which the run then continues"),
     "seed": (int, 0, "random seed of the packing and the velocity directions (>= 0)"),
     "dt_factor": ((int, float), 0.05,
                   "time step as a fraction of the binary contact time, (0, 0.2]"),

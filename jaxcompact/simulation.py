@@ -60,6 +60,25 @@ def _update_list(neighbors, positions):
 _UPDATE = None
 
 
+def state_group(fh, path):
+    """The group of an initial_state file that holds the state, and its box lengths [m]:
+    the root (attribute box_m), or the final/ group of a run file that holds one run."""
+    if "positions" not in fh and "runs" in fh:
+        runs = list(fh["runs"])
+        if len(runs) != 1:
+            raise SceneError("initial_state", f"{path} holds {len(runs)} runs; a run file "
+                             "with one run, or a file of one state, is needed")
+        group = fh["runs"][runs[0]]["final"]
+        if "positions" not in group or "box_m" not in group:
+            raise SceneError("initial_state", f"{path}'s run was stored without its "
+                             "configuration (rerun the sweep with --configurations)")
+        return group, np.asarray(group["box_m"], np.float64)
+    if "box_m" not in fh.attrs:
+        raise SceneError("initial_state", f"{path} needs datasets 'positions', "
+                         "'velocities' and the attribute 'box_m'")
+    return fh, np.asarray(fh.attrs["box_m"], np.float64)
+
+
 def read_initial_state(scene: Scene) -> dict[str, np.ndarray]:
     """Positions etc. of ``scene.initial_state`` converted to reduced units (validated)."""
     import h5py
@@ -67,13 +86,15 @@ def read_initial_state(scene: Scene) -> dict[str, np.ndarray]:
     path = scene.initial_state
     try:
         with h5py.File(path, "r") as fh:
-            if "positions" not in fh or "velocities" not in fh or "box_m" not in fh.attrs:
+            group, box = state_group(fh, path)
+            if "positions" not in group or "velocities" not in group:
                 raise SceneError("initial_state", f"{path} needs datasets 'positions', "
                                  "'velocities' and the attribute 'box_m'")
-            positions = np.asarray(fh["positions"], np.float64)
-            velocities = np.asarray(fh["velocities"], np.float64)
-            spins = np.asarray(fh["spins"], np.float64) if "spins" in fh else None
-            box = np.asarray(fh.attrs["box_m"], np.float64)
+            positions = np.asarray(group["positions"], np.float64)
+            velocities = np.asarray(group["velocities"], np.float64)
+            spins = np.asarray(group["spins"], np.float64) if "spins" in group else None
+            restart = {key: np.asarray(group[key], np.float64) for key in RESTART_KEYS
+                       if key in group}
     except OSError as err:
         raise SceneError("initial_state", f"{path} is not a readable HDF5 file: {err}") from None
     n = scene.n_particles
@@ -88,12 +109,63 @@ def read_initial_state(scene: Scene) -> dict[str, np.ndarray]:
     d = scene.diameter_m
     if np.any(positions < 0) or np.any(positions > box):
         raise SceneError("initial_state", "positions must lie inside the box [0, box_m]")
-    return {
+    config = {
         "positions": positions / d,
         "velocities": velocities / scene.velocity_unit_m_s,
         "spins": (np.zeros_like(positions) if spins is None else spins * scene.time_unit_s),
         "box": box / d,
     }
+    config.update(_restart_state(scene, restart, path))
+    return config
+
+
+#: Optional initial_state datasets (a run's final/ holds them): with all of the first three,
+#: the run continues the stored trajectory instead of starting it afresh.
+RESTART_KEYS = ("forces_n", "torques_nm", "wall_velocities_m_s", "springs", "wall_springs",
+                "wall_contact_forces_n", "wall_applied_forces_n")
+
+
+def _restart_state(scene: Scene, found: dict[str, np.ndarray], path) -> dict[str, np.ndarray]:
+    """The stored last forces, springs and wall velocities, validated, in reduced units."""
+    n = scene.n_particles
+    core = ("forces_n", "torques_nm", "wall_velocities_m_s")
+    if not any(key in found for key in core):
+        return {}
+    missing = [key for key in core + ("wall_contact_forces_n", "wall_applied_forces_n")
+               if key not in found]
+    if missing:
+        raise SceneError("initial_state", f"{path} has some restart datasets but not "
+                         f"{', '.join(missing)}; store all of a run's final/ or none")
+    shapes = {"forces_n": (n, 3), "torques_nm": (n, 3), "wall_velocities_m_s": (6,),
+              "wall_contact_forces_n": (6,), "wall_applied_forces_n": (6,)}
+    for key, arr in found.items():
+        if key in shapes and arr.shape != shapes[key]:
+            raise SceneError("initial_state", f"'{key}' has shape {arr.shape}, expected "
+                             f"{shapes[key]}")
+        if key in ("springs", "wall_springs") and (arr.ndim != 2 or arr.shape[1] != 5):
+            raise SceneError("initial_state", f"'{key}' must have rows of 5 (index, index, "
+                             f"spring x, y, z), got shape {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise SceneError("initial_state", f"'{key}' holds non-finite values")
+    for key, limit in (("springs", n), ("wall_springs", 3)):
+        if key in found and len(found[key]):
+            i, other = found[key][:, 0], found[key][:, 1]
+            if np.any(i < 0) or np.any(i >= n) or np.any(other < 0) or np.any(other >= limit):
+                raise SceneError("initial_state", f"'{key}' holds indices out of range")
+    d, force = scene.diameter_m, scene.force_unit_n
+    out = {
+        "forces": found["forces_n"] / force,
+        "torques": found["torques_nm"] / (force * d),
+        "wall_velocities": found["wall_velocities_m_s"] / scene.velocity_unit_m_s,
+        # The state's wall forces are the particles' push plus the applied pressure.
+        "wall_forces": (found["wall_contact_forces_n"] + found["wall_applied_forces_n"]) / force,
+    }
+    for key in ("springs", "wall_springs"):
+        if key in found:
+            rows = found[key].copy()
+            rows[:, 2:] /= d
+            out[key] = rows
+    return out
 
 
 def initial_configuration(scene: Scene) -> dict[str, np.ndarray]:
@@ -109,6 +181,35 @@ def initial_configuration(scene: Scene) -> dict[str, np.ndarray]:
     velocities = speed * packing.random_directions(scene.n_particles, rng)
     return {"positions": positions, "velocities": velocities,
             "spins": np.zeros_like(positions), "box": box}
+
+
+def _restored(state, config, idx, physics, dtype):
+    """``state`` with a restart's forces, wall velocities and springs (reduced units); a
+    spring goes to the slot of its partner in the new list ``idx``."""
+    import jax.numpy as jnp
+
+    n = state.positions.shape[0]
+    state = state._replace(
+        forces=jnp.asarray(config["forces"], dtype),
+        torques=jnp.asarray(config["torques"], dtype) if physics.rotation else state.torques,
+        wall_velocities=jnp.asarray(config["wall_velocities"], dtype),
+        wall_forces=jnp.asarray(config["wall_forces"], dtype))
+    springs = config.get("springs")
+    if state.history is not None and springs is not None and len(springs):
+        i, j = springs[:, 0].astype(np.int64), springs[:, 1].astype(np.int64)
+        slots = np.asarray(idx)[i] == j[:, None]
+        if not np.all(slots.any(axis=1)):
+            raise SceneError("initial_state", "a stored spring joins two particles that are "
+                             "not neighbours: the springs do not belong to these positions")
+        history = np.zeros(state.history.shape)
+        history[:, np.argmax(slots, axis=1), i] = springs[:, 2:].T
+        state = state._replace(history=jnp.asarray(history, dtype))
+    walls = config.get("wall_springs")
+    if state.wall_history is not None and walls is not None and len(walls):
+        history = np.zeros((3, 3, n))
+        history[:, walls[:, 1].astype(np.int64), walls[:, 0].astype(np.int64)] = walls[:, 2:].T
+        state = state._replace(wall_history=jnp.asarray(history, dtype))
+    return state
 
 
 class Progress:
@@ -200,7 +301,15 @@ class Compaction:
             kinetic=jnp.asarray(0.0, dt), elastic=jnp.asarray(0.0, dt),
             rotational=jnp.asarray(0.0, dt),
         )
-        state = self._forces(state, self.neighbors.idx, self.params)
+        if "forces" in config:
+            state = _restored(state, config, self.neighbors.idx, self.physics, dt)
+            # The last step's forces go on unchanged: evaluating them again would advance
+            # the springs a second time and use the full-step velocities.  Only the elastic
+            # energy (for the first stop test) comes from an evaluation.
+            elastic = self._forces(state, self.neighbors.idx, self.params).elastic
+            state = state._replace(elastic=elastic)
+        else:
+            state = self._forces(state, self.neighbors.idx, self.params)
         self.state = self._kinetic(state, self.params)
         self.reallocations = 0
         self.rebuilds = 0
@@ -438,6 +547,7 @@ class Compaction:
             contacts["f_n"] * force_unit, contacts["f_t"] * force_unit,
         ]) if len(contacts["i"]) else np.zeros((0, 4))
         final = {
+            **self._restart_data(),
             "positions": (np.asarray(state.positions, np.float64) - walls[:3]) * d,
             "velocities": np.asarray(state.velocities, np.float64) * scene.velocity_unit_m_s,
             "spins": np.asarray(state.spins, np.float64) / scene.time_unit_s,
@@ -447,6 +557,27 @@ class Compaction:
             "wall_applied_forces_n": applied * force_unit,
         }
         return Result(scene, scalars, series, {"r_over_L": radii, "void_ratio": profile}, final)
+
+    def _restart_data(self) -> dict[str, np.ndarray]:
+        """What a restart needs beyond positions and velocities, in SI (store.CONFIGURATION)."""
+        scene, state = self.scene, self.state
+        d, force = scene.diameter_m, scene.force_unit_n
+        out = {
+            "forces_n": np.asarray(state.forces, np.float64) * force,
+            "torques_nm": np.asarray(state.torques, np.float64) * force * d,
+            "wall_velocities_m_s": (np.asarray(state.wall_velocities, np.float64)
+                                    * scene.velocity_unit_m_s),
+        }
+        if state.history is not None:
+            history = np.asarray(state.history, np.float64)  # (3, M, N)
+            idx = np.asarray(self.neighbors.idx)
+            i, s = np.nonzero(np.any(history != 0, axis=0).T & (idx < idx.shape[0]))
+            out["springs"] = np.column_stack([i, idx[i, s], history[:, s, i].T * d])
+        if state.wall_history is not None:
+            history = np.asarray(state.wall_history, np.float64)  # (3, 3, N)
+            axis, i = np.nonzero(np.any(history != 0, axis=0))
+            out["wall_springs"] = np.column_stack([i, axis, history[:, axis, i].T * d])
+        return out
 
     def _pressure_forces(self):
         from .walls import pressure_forces

@@ -10,6 +10,8 @@ Schema (``schema_version`` = 1, root attribute), physical units::
       profile/{r_over_L,void_ratio}
       final/{positions,velocities,spins,contacts,box_m,wall_contact_forces_n,
              wall_applied_forces_n}   contacts: (k, 4) rows (i, j, f_n [N], |f_t| [N])
+      final/{forces_n,torques_nm,wall_velocities_m_s[,springs][,wall_springs]}  what a
+             restart needs to continue the same trajectory (see CONFIGURATION)
 
 A file is written whole into a temporary sibling and renamed over the target, so a reader
 (or a killed writer) only ever sees a complete file.
@@ -44,6 +46,13 @@ def _attr(value: Any):
     return value
 
 
+#: final/ datasets stored only with the configuration: the state a restart continues from
+#: (springs: (k, 5) rows (i, j, spring vector [m]) of every neighbour slot holding one, each
+#: pair from both sides; wall_springs: (k, 5) rows (i, axis, spring [m])).
+CONFIGURATION = ("positions", "velocities", "spins", "contacts", "forces_n", "torques_nm",
+                 "wall_velocities_m_s", "springs", "wall_springs")
+
+
 def write_run(group, result, with_configuration: bool = True) -> None:
     for key, value in result.scene.to_dict().items():
         group.attrs[key] = _attr(value)
@@ -55,7 +64,7 @@ def write_run(group, result, with_configuration: bool = True) -> None:
             sub.create_dataset(key, data=np.asarray(value))
     final = group.create_group("final")
     for key, value in result.final.items():
-        if with_configuration or key not in ("positions", "velocities", "spins", "contacts"):
+        if with_configuration or key not in CONFIGURATION:
             final.create_dataset(key, data=np.asarray(value), compression="gzip")
 
 

@@ -1,10 +1,14 @@
 """`jaxcompact run` end to end: HDF5 layout, round trip, restart from a stored state."""
 
+import tomllib
+
 import h5py
 import numpy as np
 import pytest
 
+from jaxcompact.batch import Batch
 from jaxcompact.cli import main
+from jaxcompact.scene import Scene
 from jaxcompact.store import SCHEMA_VERSION, read_runs
 
 SCENE = """
@@ -80,6 +84,50 @@ def test_restart_from_a_stored_state_continues_the_same_system(run_file, tmp_pat
     # one step later the box and packing are where the first run left them
     assert rerun["attrs"]["void_ratio"] == pytest.approx(run["attrs"]["void_ratio"], rel=1e-3)
     assert np.allclose(rerun["final"]["positions"], run["final"]["positions"], atol=1e-3 * 1e-4)
+
+
+def test_restart_continues_the_trajectory_of_a_straight_run(run_file, tmp_path):
+    # Pressure walls, cohesion, particle and wall friction: springs, wall springs and wall
+    # velocities must all come through the file.
+    scene, _ = run_file
+    keys = ["--set", "friction=0.3", "--set", "stop_ratio=0.0", "--set", "seed=5"]
+    straight, first, second = (tmp_path / f"{name}.h5" for name in ("straight", "a", "b"))
+    assert main(["run", str(scene), "--out", str(straight), "--set", "max_steps=2000",
+                 *keys]) == 0
+    assert main(["run", str(scene), "--out", str(first), "--set", "max_steps=1000",
+                 *keys]) == 0
+    assert main(["run", str(scene), "--out", str(second), "--set", "max_steps=1000",
+                 "--set", f'initial_state="{first}"', *keys]) == 0
+    a = next(iter(read_runs(first).values()))
+    assert len(a["final"]["springs"]) > 10 and len(a["final"]["wall_springs"]) > 0
+    assert np.any(a["final"]["wall_velocities_m_s"] != 0)
+    end, restarted = (next(iter(read_runs(f).values())) for f in (straight, second))
+    d = end["attrs"]["diameter_m"]
+    # The straight run's box moved; the restart put its lo walls at 0 again.
+    shift = np.asarray(end["final"]["positions"]) - np.asarray(restarted["final"]["positions"])
+    assert np.max(np.abs(shift)) / d < 1e-6
+    np.testing.assert_allclose(restarted["final"]["box_m"], end["final"]["box_m"],
+                               rtol=0, atol=1e-6 * d)
+    assert restarted["attrs"]["void_ratio"] == pytest.approx(end["attrs"]["void_ratio"],
+                                                             rel=1e-9)
+    # A campaign's batch continues it the same way.
+    batched = []
+    values = {**tomllib.loads(SCENE)["scene"], "friction": 0.3, "stop_ratio": 0.0, "seed": 5,
+              "max_steps": 1000, "initial_state": str(first)}
+    Batch([Scene.from_dict(values)], 1, batched.append).run()
+    np.testing.assert_allclose(batched[0].final["positions"], restarted["final"]["positions"],
+                               rtol=0, atol=1e-9 * d)
+    # Without the restart data (positions, velocities and spins only) the same check fails.
+    bare, third = tmp_path / "bare.h5", tmp_path / "c.h5"
+    with h5py.File(bare, "w") as fh:
+        for key in ("positions", "velocities", "spins"):
+            fh[key] = a["final"][key]
+        fh.attrs["box_m"] = a["final"]["box_m"]
+    assert main(["run", str(scene), "--out", str(third), "--set", "max_steps=1000",
+                 "--set", f'initial_state="{bare}"', *keys]) == 0
+    other = next(iter(read_runs(third).values()))
+    apart = np.asarray(end["final"]["positions"]) - np.asarray(other["final"]["positions"])
+    assert np.max(np.abs(apart)) / d > 1e-4
 
 
 def test_bad_initial_state_is_rejected(tmp_path, capsys):
