@@ -161,16 +161,20 @@ class Batch:
         positions = compaction.state.positions
         if self.template is None:
             self.template = self._make_template([positions], 0)
+        # The walls first: a wider near-wall list reallocates every member onto a new
+        # template, and the member's own list must come from that one (a list of the old
+        # template carries other cell-list functions and cannot be stacked with them).
+        self._place_walls(compaction)
         fresh = _update_list(self.template, positions)
         if fresh.did_buffer_overflow:
             self._reallocate(extra=[positions])
+            self._place_walls(compaction)  # at the near-wall width the reallocation chose
             fresh = _update_list(self.template, positions)
         if compaction.state.history is not None:
             # Only the width of its list changes; a restarted member's springs follow.
             compaction.state = compaction.state._replace(history=remap_history(
                 compaction.neighbors.idx, fresh.idx, compaction.state.history))
         compaction.neighbors = fresh
-        self._place_walls(compaction)
         return Member(scene, compaction, time.perf_counter())
 
     def _make_template(self, positions: list, at_least: int):

@@ -105,6 +105,36 @@ def test_list_overflow_in_a_batch_is_recovered(runs):
         assert_same_run(result, single[result.scene.seed], tol=1e-8)
 
 
+def test_a_member_that_widens_the_near_wall_list_joins_the_batch(tmp_path):
+    """A member needing a wider near-wall list reallocates the batch onto a new list
+    template, and its own list must come from that template: a list of the old one carries
+    other cell-list functions, and stacking it failed (a second batch at N = 2000 crashed
+    on it).  Here a first member kept away from the walls sets a narrow near-wall list and
+    a random packing in the same box widens it."""
+    from jaxcompact import packing
+    from jaxcompact.batch import Batch
+
+    keys = dict(n_particles=60, initial_void_ratio=10.0, max_steps=20, series_every=10,
+                stop_ratio=0.0, sigma_c_mpa=1.0)
+    random = Scene.from_dict({**keys, "seed": 1})
+    box = packing.box_for(60, 10.0)
+    grid = np.stack(np.meshgrid(*[np.arange(4)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    centre = (box / 2 + 1.1 * (grid - 1.5))[:60]  # at least 1.2 d from every wall
+    assert np.all(centre > 1.2) and np.all(centre < box - 1.2)
+    state = tmp_path / "centre.h5"
+    with h5py.File(state, "w") as fh:
+        fh["positions"] = centre * random.diameter_m
+        fh["velocities"] = np.zeros((60, 3))
+        fh.attrs["box_m"] = box * random.diameter_m
+    inner = Scene.from_dict({**keys, "initial_state": str(state)})
+    results = []
+    batch = Batch([inner, random], 2, results.append)
+    batch.run()
+    assert batch.wall_capacity is not None and batch.wall_capacity > 16  # it was widened
+    assert [r.scalars["status"] for r in results] == ["done", "done"]
+    assert all(r.scalars["steps"] == 20 for r in results)
+
+
 def test_failing_member_is_isolated(tmp_path, runs):
     from jaxcompact import packing
     from jaxcompact.batch import Batch
