@@ -58,6 +58,8 @@ from typing import Any
 
 import numpy as np
 
+from .scene import RIGID_LIMIT, eta, eta_star, p_crit
+
 
 def _jax():
     import jax
@@ -66,24 +68,10 @@ def _jax():
     return jax
 
 
-def eta(sigma_c, pressure):
-    """Cohesion number sigma_c / p."""
-    return np.asarray(sigma_c) / np.asarray(pressure)
-
-
-def eta_star(sigma_c, pressure, sigma_e):
-    """Modified cohesion number sigma_c / sqrt(p sigma_e)."""
-    return np.asarray(sigma_c) / np.sqrt(np.asarray(pressure) * np.asarray(sigma_e))
-
-
-def p_crit(sigma_c, sigma_e):
-    """Critical pressure sigma_c^2 / sigma_e."""
-    return np.asarray(sigma_c) ** 2 / np.asarray(sigma_e)
-
-
 def collapse_variable(sigma_c, pressure, sigma_e, gamma):
     """x = eta (p/sigma_e)^gamma: eta at gamma = 0, eta* at gamma = 1/2."""
-    return eta(sigma_c, pressure) * (np.asarray(pressure) / np.asarray(sigma_e)) ** gamma
+    pressure = np.asarray(pressure)
+    return eta(np.asarray(sigma_c), pressure) * (pressure / np.asarray(sigma_e)) ** gamma
 
 
 # --- optimisation ----------------------------------------------------------------------
@@ -566,7 +554,7 @@ def fit_z_collapse(sigma_c, pressure, sigma_e, z_values, weights=None, bootstrap
 
 
 # --- campaign analysis -----------------------------------------------------------------
-DEFORMABLE_RATIO = 0.05        # sigma_c/sigma_e above this leaves the rigid-particle model
+DEFORMABLE_RATIO = RIGID_LIMIT  # sigma_c/sigma_e above this leaves the rigid-particle model
 OUTLIER_K = 4.0                # robust standard deviations beyond which a run is an outlier
 REPLICATE_PRIOR_DOF = 2.0      # degrees of freedom given to the pooled replicate variance
 PLATEAU_E_R = 0.1              # runs with fitted e_r below this (above 1 - this) pin a plateau

@@ -23,6 +23,22 @@ RIGID_LIMIT = 0.05
 REFERENCE_N = 17657
 
 
+# --- dimensionless groups (SPEC section 3): numbers or numpy arrays alike -------------
+def eta(sigma_c, pressure):
+    """Cohesion number sigma_c / p."""
+    return sigma_c / pressure
+
+
+def eta_star(sigma_c, pressure, sigma_e):
+    """Modified cohesion number sigma_c / sqrt(p sigma_e)."""
+    return sigma_c / (pressure * sigma_e) ** 0.5
+
+
+def p_crit(sigma_c, sigma_e):
+    """Critical pressure sigma_c^2 / sigma_e."""
+    return sigma_c**2 / sigma_e
+
+
 class SceneError(ValueError):
     """A scene value is invalid; ``key`` names the offending key."""
 
@@ -275,17 +291,15 @@ class Scene:
     # --- dimensionless groups (SPEC section 3) -------------------------------------------
     @property
     def eta(self) -> float:
-        """Cohesion number sigma_c / p."""
-        return self.sigma_c_mpa / self.pressure_mpa
+        return eta(self.sigma_c_mpa, self.pressure_mpa)
 
     @property
     def eta_star(self) -> float:
-        """Modified cohesion number sigma_c / sqrt(p sigma_e)."""
-        return self.sigma_c_mpa / math.sqrt(self.pressure_mpa * self.sigma_e_mpa)
+        return eta_star(self.sigma_c_mpa, self.pressure_mpa, self.sigma_e_mpa)
 
     @property
     def p_crit_mpa(self) -> float:
-        return self.sigma_c_mpa**2 / self.sigma_e_mpa
+        return p_crit(self.sigma_c_mpa, self.sigma_e_mpa)
 
     @property
     def wall_mass(self) -> float:

@@ -272,7 +272,6 @@ class Compaction:
         self.advance = make_advance(self.physics, self.skin)
         self.skin_increases = 0
         self._forces, self._kinetic = make_helpers(self.physics)
-        self._empty_history = empty_history
         dt = self.dtype
         positions = jnp.asarray(config["positions"], dt)
         self.neighbors = None
@@ -600,8 +599,3 @@ def stationary(samples: list[dict[str, Any]], window: int, tol: float) -> bool:
         if mean <= 0 or (values.max() - values.min()) > tol * mean:
             return False
     return True
-
-
-def run_scene(scene: Scene, progress: Callable[..., None] | None = None) -> Result:
-    """Run one compaction to its stop test (or ``max_steps``)."""
-    return Compaction(scene).run(progress)
