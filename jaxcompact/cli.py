@@ -29,14 +29,18 @@ def _para(text: str) -> str:
 SCENE_HELP = _scene_help()
 
 
-def _overrides(pairs: list[str]) -> dict:
-    out = {}
+def _pairs(pairs: list[str], option: str) -> list[tuple[str, object]]:
+    out = []
     for pair in pairs:
         if "=" not in pair:
-            raise InputError("--set", f"takes key=value, got {pair!r}")
+            raise InputError(option, f"takes key=value, got {pair!r}")
         key, value = pair.split("=", 1)
-        out[key.strip()] = parse_value(value.strip())
+        out.append((key.strip(), parse_value(value.strip())))
     return out
+
+
+def _overrides(pairs: list[str]) -> dict:
+    return dict(_pairs(pairs, "--set"))
 
 
 def _out_file(name: str, example: str = "run.h5") -> Path:
@@ -80,9 +84,9 @@ def cmd_run(args) -> int:
 
 
 def cmd_sweep(args) -> int:
-    from .sweep import describe, load_sweep
+    from .sweep import describe, load_sweep, select
 
-    campaign = load_sweep(args.sweep, _overrides(args.set))
+    campaign = select(load_sweep(args.sweep, _overrides(args.set)), _pairs(args.only, "--only"))
     out = _out_file(args.out, "campaign.h5")
     if args.batch < 1:
         raise InputError("--batch", f"must be >= 1, got {args.batch}")
@@ -425,6 +429,10 @@ def build_parser() -> argparse.ArgumentParser:
                        help="start no new run after this many hours (runs in flight "
                             "finish); rerun to resume")
     _add_set(sweep, "override a scene key at every point (TOML literal), may repeat")
+    sweep.add_argument("--only", action="append", default=[], metavar="KEY=VALUE",
+                       help="run only the points whose scene has KEY = VALUE (TOML literal; "
+                            "may repeat: values of one key are alternatives, different keys "
+                            "must all hold), e.g. one N per process")
     sweep.set_defaults(func=cmd_sweep)
     sens = sub.add_parser(
         "sensitivity", help="derivatives of the void ratio with respect to ln parameters",

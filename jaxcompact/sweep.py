@@ -22,6 +22,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import itertools
+import math
 import os
 import sys
 import tempfile
@@ -105,6 +106,36 @@ def load_sweep(path: str | Path, overrides: dict[str, Any] | None = None) -> Cam
                 seen.add(rid)
                 scenes.append(scene)
     return Campaign(path.stem, text, scenes)
+
+
+def select(campaign: Campaign, only: list[tuple[str, Any]]) -> Campaign:
+    """The points of ``campaign`` whose scene has each given key at one of its given values
+    (values of one key are alternatives, different keys must all hold): a slice of a sweep
+    file to run as its own resumable piece, for example one N per core."""
+    if not only:
+        return campaign
+    wanted: dict[str, list[Any]] = {}
+    for key, value in only:
+        if key not in KEYS:
+            raise unknown_key(key, " in --only")
+        wanted.setdefault(key, []).append(value)
+
+    def matches(scene: Scene, key: str) -> bool:
+        have = getattr(scene, key)
+        return any(have == value or (isinstance(have, float) and not isinstance(value, bool)
+                                     and isinstance(value, (int, float))
+                                     and math.isclose(have, value, rel_tol=1e-12))
+                   for value in wanted[key])
+
+    scenes = [s for s in campaign.scenes if all(matches(s, k) for k in wanted)]
+    if not scenes:
+        present = "; ".join(
+            f"{k}: " + ", ".join(map(repr, sorted({getattr(s, k) for s in campaign.scenes},
+                                                   key=repr)))
+            for k in wanted)
+        raise InputError("--only", f"selects none of the {len(campaign.scenes)} runs of "
+                                   f"{campaign.name} (its values: {present})")
+    return Campaign(campaign.name, campaign.text, scenes)
 
 
 def spread_order(n: int) -> list[int]:

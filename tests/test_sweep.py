@@ -16,7 +16,7 @@ import h5py
 import numpy as np
 import pytest
 
-from jaxcompact.scene import Scene, SceneError
+from jaxcompact.scene import InputError, Scene, SceneError
 
 # Short horizons: the dynamics is chaotic (rounding differences grow ~e-fold every
 # ~150 steps here), so "the same run" is checked where rounding has not grown yet.
@@ -387,7 +387,6 @@ def test_bad_sweep_files_name_the_key(tmp_path, text, key, message):
     ("[scene\n", "not valid TOML: "),
 ])
 def test_bad_sweep_files_name_the_file(tmp_path, text, message):
-    from jaxcompact.scene import InputError
     from jaxcompact.sweep import load_sweep
 
     path = tmp_path / "bad.toml"
@@ -464,3 +463,34 @@ def test_spread_order_samples_the_whole_grid_early():
     assert len({s.sigma_e_mpa for s in first}) == 5
     # File order would have spent those 32 runs on the two lowest sigma_c.
     assert len({s.sigma_c_mpa for s in scenes[:32]}) == 2
+
+
+def test_only_selects_a_slice_of_the_sweep_file(tmp_path):
+    from jaxcompact.cli import main
+    from jaxcompact.sweep import load_sweep, select
+
+    path = tmp_path / "c.toml"
+    path.write_text(textwrap.dedent("""
+        [scene]
+        seed = 1
+        [grid]
+        n_particles = [20, 40]
+        sigma_c_mpa = [0.1, 3.031]
+        replicas = 2
+    """))
+    campaign = load_sweep(path)
+    picked = select(campaign, [("n_particles", 40), ("seed", 1)])
+    assert {(s.n_particles, s.sigma_c_mpa, s.seed) for s in picked.scenes} == \
+        {(40, 0.1, 1), (40, 3.031, 1)}
+    # Values of one key are alternatives; an int matches a float key.
+    both = select(campaign, [("seed", 1), ("seed", 2), ("sigma_c_mpa", 3.031)])
+    assert sorted((s.n_particles, s.seed) for s in both.scenes) == \
+        [(20, 1), (20, 2), (40, 1), (40, 2)]
+    assert select(campaign, []) is campaign
+    with pytest.raises(SceneError, match="did you mean 'n_particles'"):
+        select(campaign, [("n_particle", 40)])
+    with pytest.raises(InputError, match=r"selects none of the 8 runs .*n_particles: 20, 40"):
+        select(campaign, [("n_particles", 500)])
+    assert main(["sweep", str(path), "--out", str(tmp_path / "x.h5"),
+                 "--only", "n_particles=500"]) == 2
+    assert not (tmp_path / "x.h5").exists()
