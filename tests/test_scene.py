@@ -1,6 +1,7 @@
 """Scene validation: every bad value fails with a message naming the key and the range."""
 
 import math
+import re
 import subprocess
 import sys
 
@@ -215,3 +216,64 @@ def test_help_is_wrapped_and_shows_readable_defaults(command, capsys, monkeypatc
         assert "(default sqrt(0.2) = 0.4472)" in flat
         assert "(default 0.01/57 = 0.0001754)" in flat
         assert "(default 2e-7)" in flat
+
+
+def _readme_key_rows():
+    """(names, separator, default cell) of each row of the README's scene-key table."""
+    from pathlib import Path
+
+    text = (Path(__file__).parents[1] / "README.md").read_text()
+    section = text.split("## Scene keys", 1)[1].split("\n## ", 1)[0]
+    rows = []
+    for line in section.splitlines():
+        if not line.startswith("| `"):
+            continue
+        cells = [c.strip() for c in line.strip().strip("|").split(" | ")]
+        names = re.findall(r"`([a-z0-9_]+)`", cells[0])
+        separator = " / " if " / " in cells[0] else ", "
+        rows.append((names, separator, cells[1]))
+    return rows
+
+
+def _readme_default(cell: str):
+    if cell.startswith("= `"):
+        return None  # "= `friction`": the default is another key's value
+    if cell.startswith('"'):
+        return cell.strip('"')
+    if cell in ("true", "false"):
+        return cell == "true"
+    number = cell.replace(" ", "")
+    if "/" in number:
+        top, bottom = number.split("/")
+        return float(top) / float(bottom)
+    return float(number)
+
+
+def test_readme_key_table_agrees_with_the_scene_keys():
+    from jaxcompact.scene import KEYS
+
+    rows = _readme_key_rows()
+    listed = [name for names, _, _ in rows for name in names]
+    assert sorted(listed) == sorted(KEYS), "README table and KEYS list different keys"
+    assert len(listed) == len(set(listed)), "a key is listed twice"
+    checked = 0
+    for names, separator, cell in rows:
+        if separator == " / ":
+            continue  # alternatives (alpha_n / restitution): one default for the pair
+        parts = cell.split(", ") if len(names) > 1 else [cell]
+        assert len(parts) == len(names), (names, cell)
+        for name, part in zip(names, parts, strict=True):
+            want, got = KEYS[name][1], _readme_default(part)
+            if isinstance(want, bool) or want is None or isinstance(want, str):
+                assert got == want, (name, part, want)
+            else:
+                assert got == pytest.approx(want, rel=1e-3), (name, part, want)
+            checked += 1
+    assert checked >= len(KEYS) - 4
+    # The CLI help is rendered from the same table: every key, with its default.
+    from jaxcompact.cli import SCENE_HELP
+    from jaxcompact.scene import key_help
+
+    flat = " ".join(SCENE_HELP.split())
+    for name in KEYS:
+        assert f"{name} {' '.join(key_help(name).split())}" in flat, name
