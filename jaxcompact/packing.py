@@ -58,6 +58,8 @@ _MAX_CHUNKS = 40
 #: Capacities of the relaxation's neighbour list are rounded up to multiples of this, so
 #: that packings of different seeds share a few compiled shapes.
 _CAPACITY_BUCKET = 8
+#: Default clearance between spheres, and from the walls, of a random packing [d].
+MIN_GAP = 1e-3
 _MAX_REALLOCATIONS = 20
 
 
@@ -117,7 +119,7 @@ def random_packing(
     n_particles: int,
     box: Sequence[float] | np.ndarray,
     seed: int,
-    min_gap: float = 1e-3,
+    min_gap: float = MIN_GAP,
 ) -> np.ndarray:
     """Random non-overlapping unit-diameter spheres in a walled box.
 

@@ -89,7 +89,7 @@ def restitution_from_alpha(alpha_n: float) -> float:
 
 # key: (type, default, description).  The defaults are the reference study's where it has one.
 KEYS: dict[str, tuple[type | tuple[type, ...], Any, str]] = {
-    "n_particles": (int, 500, "number of spheres N (>= 2)"),
+    "n_particles": (int, 500, "number of spheres N (>= 1)"),
     "sigma_c_mpa": ((int, float), 1.0, "cohesive stress sigma_c = f_c/d^2 [MPa] (>= 0)"),
     "pressure_mpa": ((int, float), 0.1, "applied wall pressure p [MPa] (> 0)"),
     "sigma_e_mpa": ((int, float), 1.0e4, "elastic stress sigma_e = k_n/d [MPa] (> 0)"),
@@ -235,7 +235,7 @@ class Scene:
                                                          c["initial_void_ratio"])
         if c["wall_friction"] is None:
             c["wall_friction"] = c["friction"]
-        _require("n_particles", c["n_particles"] >= 2, ">= 2", c["n_particles"])
+        _require("n_particles", c["n_particles"] >= 1, ">= 1", c["n_particles"])
         _require("sigma_c_mpa", c["sigma_c_mpa"] >= 0, ">= 0", c["sigma_c_mpa"])
         _require("pressure_mpa", c["pressure_mpa"] > 0, "> 0", c["pressure_mpa"])
         _require("sigma_e_mpa", c["sigma_e_mpa"] > 0, "> 0", c["sigma_e_mpa"])
@@ -258,6 +258,17 @@ class Scene:
         )
         _require("kinetic_pressure_mpa", c["kinetic_pressure_mpa"] >= 0, ">= 0",
                  c["kinetic_pressure_mpa"])
+        if not c["initial_state"]:
+            # Few spheres at a dense e_i make a box narrower than one sphere (N = 1 at
+            # e_i = 1.72: 0.96 d); say so here rather than fail later in the packing.
+            from .packing import MIN_GAP, box_for
+
+            side = float(min(box_for(c["n_particles"], c["initial_void_ratio"])))
+            if side < 1.0 + 2.0 * MIN_GAP:
+                raise SceneError("initial_void_ratio",
+                                 f"{c['initial_void_ratio']} gives {c['n_particles']} "
+                                 f"sphere(s) a box {side:.3f} d wide, too narrow for one "
+                                 "sphere: raise it, or place the spheres with initial_state")
         _require("diameter_m", c["diameter_m"] > 0, "> 0", c["diameter_m"])
         _require("density_kg_m3", c["density_kg_m3"] > 0, "> 0", c["density_kg_m3"])
         _require("walls", c["walls"] in ("pressure", "fixed"), '"pressure" or "fixed"', c["walls"])

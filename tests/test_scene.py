@@ -17,7 +17,7 @@ from jaxcompact.scene import (
 )
 
 BAD = [
-    ("n_particles", 1, ">= 2"),
+    ("n_particles", 0, ">= 1"),
     ("n_particles", 2.5, "integer"),
     ("sigma_c_mpa", -1.0, ">= 0"),
     ("sigma_c_mpa", "big", "number"),
@@ -277,3 +277,14 @@ def test_readme_key_table_agrees_with_the_scene_keys():
     flat = " ".join(SCENE_HELP.split())
     for name in KEYS:
         assert f"{name} {' '.join(key_help(name).split())}" in flat, name
+
+
+def test_a_single_sphere_needs_a_box_that_holds_it(tmp_path):
+    with pytest.raises(SceneError, match="0.962 d wide, too narrow for one sphere") as err:
+        Scene.from_dict({"n_particles": 1})
+    assert err.value.key == "initial_void_ratio"
+    assert Scene.from_dict({"n_particles": 1, "initial_void_ratio": 3.0}).n_particles == 1
+    # Placed by hand, any e_i is the user's business.
+    (tmp_path / "one.h5").write_bytes(b"")  # validation checks only that the file exists
+    placed = Scene.from_dict({"n_particles": 1, "initial_state": str(tmp_path / "one.h5")})
+    assert placed.n_particles == 1

@@ -24,9 +24,9 @@ DT = DT_FACTOR * math.pi / math.sqrt(2)
 
 
 def impact(v0, fc, alpha, steps, dt_factor=DT_FACTOR, gap0=GAP0):
-    """Gap of particle 0 to the x_lo wall after each step; particle 1 idles far away."""
-    positions = [[0.5 + gap0, 5.0, 5.0], [7.0, 5.0, 5.0]]
-    velocities = [[-v0, 0.0, 0.0], [0.0, 0.0, 0.0]]
+    """Gap of a lone sphere (N = 1) to the x_lo wall after each step."""
+    positions = [[0.5 + gap0, 5.0, 5.0]]
+    velocities = [[-v0, 0.0, 0.0]]
     keys = dict(friction=0.0, alpha_n=alpha, dt_factor=dt_factor, **reduced_fc(fc))
     sim = make_compaction(positions, velocities, [10.0, 10.0, 10.0], **keys)
     gaps, speeds = [], []
