@@ -9,6 +9,10 @@ are still found (the free-space distance removes the false candidates).
 
 from __future__ import annotations
 
+import importlib
+import importlib.util
+import sys
+import types
 import warnings
 
 import jax.numpy as jnp
@@ -22,9 +26,38 @@ warnings.filterwarnings("ignore", message="scatter inputs have incompatible type
 BOX_MARGIN = 0.1
 
 
+def jax_md(*names: str):
+    """jax-md's submodules ``names``, without running its package ``__init__``.
+
+    That file imports every submodule, and rigid_body evaluates shapes at import time:
+    12 s of a 13 s ``jaxcompact run`` start-up outside JAX itself (measured on a loaded
+    2-core machine; partition and space alone take 0.1 s).  The package module put in its
+    place resolves any other submodule on first attribute access, so later code that
+    uses ``jax_md.energy`` and the like in the same process still finds it."""
+    if "jax_md" not in sys.modules:
+        spec = importlib.util.find_spec("jax_md")
+        if spec is None or spec.submodule_search_locations is None:
+            raise ImportError("jax-md is not installed (pip install jax-md)")
+        package = types.ModuleType("jax_md")
+        package.__path__ = list(spec.submodule_search_locations)
+        package.__spec__ = spec
+        package.__file__ = spec.origin
+
+        def __getattr__(name: str):
+            try:
+                return importlib.import_module(f"jax_md.{name}")
+            except ModuleNotFoundError:
+                raise AttributeError(f"module 'jax_md' has no attribute {name!r}") from None
+
+        package.__getattr__ = __getattr__
+        sys.modules["jax_md"] = package
+    modules = tuple(importlib.import_module(f"jax_md.{name}") for name in names)
+    return modules[0] if len(modules) == 1 else modules
+
+
 def make_neighbor_fns(box_lengths, skin: float, capacity_multiplier: float = 1.25):
     """jax-md (allocate, update) pair for spheres of diameter 1 with the given skin."""
-    from jax_md import partition, space
+    partition, space = jax_md("partition", "space")
 
     displacement, _ = space.free()
     box = jnp.asarray(np.asarray(box_lengths, dtype=np.float64) * (1.0 + 2.0 * BOX_MARGIN))

@@ -226,7 +226,10 @@ def _relaxer(box: tuple, min_gap: float, wall_lo: tuple, wall_hi: tuple):
     neighbour-list capacities match reuse the compiled code."""
     import jax
     import jax.numpy as jnp
-    from jax_md import energy, minimize, partition, space
+
+    from .neighbors import jax_md
+
+    energy, minimize, partition, space = jax_md("energy", "minimize", "partition", "space")
 
     # float32 throughout, whatever the caller's x64 setting: it is faster, and
     # gives the same result either way. The hard constraints are checked

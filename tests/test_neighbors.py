@@ -1,5 +1,8 @@
 """Neighbour list, rebuilds and history remapping against an all-pairs reference."""
 
+import subprocess
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -111,3 +114,24 @@ def test_fixed_walls_never_move(walls):
     assert sim.wall_contact_count() >= 0
     assert np.array_equal(np.asarray(sim.state.walls), start)
     assert np.all(np.asarray(sim.state.wall_velocities) == 0)
+
+
+def test_jax_md_is_imported_without_its_package_init():
+    """Only the submodules we use are loaded (the package's own __init__ imports all of
+    them, 12 s of start-up); any other one still resolves on attribute access."""
+    code = (
+        "import sys\n"
+        "from jaxcompact.neighbors import jax_md\n"
+        "partition, space = jax_md('partition', 'space')\n"
+        "assert 'jax_md.rigid_body' not in sys.modules and 'jax_md.energy' not in sys.modules\n"
+        "import jax_md as package\n"
+        "assert package.partition is partition\n"
+        "assert package.util.__name__ == 'jax_md.util'\n"
+        "try:\n"
+        "    package.no_such_module\n"
+        "except AttributeError:\n"
+        "    print('ok')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True)
+    assert out.stdout.strip() == "ok"
