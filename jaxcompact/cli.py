@@ -10,9 +10,14 @@ import argparse
 import math
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 from .scene import KEYS, InputError, SceneError, key_help, load_scene, parse_value
+
+#: As near the process start as this module can see (the interpreter and the light
+#: imports above come before it): the origin of ``run --profile``.
+_STARTED = time.perf_counter()
 
 
 def _scene_help() -> str:
@@ -54,6 +59,55 @@ def _out_file(name: str, example: str = "run.h5") -> Path:
     return out
 
 
+class _Timer:
+    """Wall-clock phases of ``run --profile``; the step loop is split at its first chunk,
+    which carries the compilation of the compiled loop."""
+
+    def __init__(self, progress):
+        self.progress = progress
+        self.marks: list[tuple[str, float]] = [("start", _STARTED)]
+        self.chunks: list[tuple[int, float]] = []
+
+    def mark(self, name: str) -> None:
+        self.marks.append((name, time.perf_counter()))
+
+    def __call__(self, info, final: bool = False) -> None:
+        if final:
+            self.mark("loop")
+        else:
+            self.chunks.append((int(info["step"]), time.perf_counter()))
+        self.progress(info, final)
+
+    def report(self, steps0: int) -> str:
+        labels = {"import": "imports (Python, JAX, jaxcompact)",
+                  "setup": "set-up (packing or state file, lists, first forces)",
+                  "loop": "step loop", "measures": "final measures",
+                  "write": "writing the run file"}
+        at = dict(self.marks)
+        total = self.marks[-1][1] - _STARTED
+        lines, outside = [], None
+        for (_, t0), (name, t) in zip(self.marks, self.marks[1:], strict=False):
+            lines.append(f"  {labels[name]:<54s}{t - t0:8.2f} s")
+            if name != "loop":
+                continue
+            if len(self.chunks) < 2:
+                lines.append("    (one chunk: compilation and stepping cannot be told apart; "
+                             "give more steps than series_every)")
+                continue
+            (first, first_at), (last, last_at) = self.chunks[0], self.chunks[-1]
+            per_step = (last_at - first_at) / (last - first)
+            lines.append(f"  {f'  first chunk, {first - steps0} steps, with compilation':<54s}"
+                         f"{first_at - at['setup']:8.2f} s")
+            lines.append(f"  {f'  later chunks, {last - first} steps':<54s}"
+                         f"{last_at - first_at:8.2f} s  ({1e3 * per_step:.3g} ms/step)")
+            outside = total - per_step * (last - steps0)
+        if outside is not None:
+            lines.append(f"  {'outside the steady step loop (compilation included)':<54s}"
+                         f"{outside:8.2f} s")
+        lines.append(f"  {'total':<54s}{total:8.2f} s")
+        return "profile (wall-clock):\n" + "\n".join(lines)
+
+
 def cmd_run(args) -> int:
     from .store import run_id
 
@@ -65,12 +119,19 @@ def cmd_run(args) -> int:
           f"{scene.sigma_c_mpa:g} MPa, p = {scene.pressure_mpa:g} MPa, sigma_e = "
           f"{scene.sigma_e_mpa:g} MPa, eta* = {scene.eta_star:.4g}, {scene.dtype}",
           file=sys.stderr)
-    from .simulation import Compaction, Progress
+    from .simulation import Compaction, Progress, _jax
     from .store import save_results
 
+    _jax()
+    timer = _Timer(Progress())
+    timer.mark("import")
     compaction = Compaction(scene)
-    result = compaction.run(Progress())
+    timer.mark("setup")
+    steps0 = int(compaction.state.step)
+    result = compaction.run(timer if args.profile else timer.progress)
+    timer.mark("measures")
     save_results(out, [result])
+    timer.mark("write")
     s = result.scalars
     print(f"status      {s['status']}{'  (' + s['failure'] + ')' if s['failure'] else ''}")
     print(f"converged   {s['converged']} ({s['stop_reason']})  after {s['steps']} steps "
@@ -80,6 +141,8 @@ def cmd_run(args) -> int:
           f"wall contacts {s['n_wall_contacts']}")
     print(f"beta+ = {s['beta_plus']:.4g}   beta- = {s['beta_minus']:.4g}")
     print(f"written     {out}")
+    if args.profile:
+        print(timer.report(steps0))
     return 0 if s["status"] == "done" else 1
 
 
@@ -386,6 +449,10 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="Scene keys:\n" + SCENE_HELP)
     run.add_argument("scene", help="scene TOML file")
     run.add_argument("--out", required=True, help="HDF5 file to write (replaced atomically)")
+    run.add_argument("--profile", action="store_true",
+                     help="print where the wall-clock time went: imports, set-up, the step "
+                          "loop (its first chunk, with compilation, apart), final measures, "
+                          "writing")
     _add_set(run, "override a scene key (TOML literal), may repeat")
     run.set_defaults(func=cmd_run)
     sweep = sub.add_parser(

@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -46,7 +48,50 @@ def _jax():
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    _use_compilation_cache(jax)
     return jax
+
+
+#: Environment variable: a directory for the compiled-program cache, or 0 to switch it off.
+CACHE_VARIABLE = "JAXCOMPACT_CACHE"
+
+
+def compilation_cache_dir() -> Path | None:
+    """Where compiled programs persist between processes: $JAXCOMPACT_CACHE, else
+    $XDG_CACHE_HOME/jaxcompact/xla (~/.cache/...); None when switched off (0)."""
+    setting = os.environ.get(CACHE_VARIABLE, "").strip()
+    if setting.lower() in ("0", "off", "false", "no"):
+        return None
+    if setting:
+        return Path(setting).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "jaxcompact" / "xla"
+
+
+def _use_compilation_cache(jax) -> None:
+    """JAX's persistent compilation cache, on by default: a run spends most of its
+    start-up compiling (the step loop, and jax-md's list allocation op by op), and the same
+    shapes recur in every run and sweep.  Measured on the peer scene (N = 17 657), the time
+    outside the steady step loop fell from 22.4 s to 10.8 s on a second run (loaded 2-core
+    machine).  A cache directory set for JAX itself is left alone."""
+    if getattr(_use_compilation_cache, "done", False):
+        return
+    _use_compilation_cache.done = True
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR") or jax.config.jax_compilation_cache_dir:
+        return
+    path = compilation_cache_dir()
+    if path is None:
+        return
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        print(f"notice: no compilation cache ({path}: {err.strerror}); set {CACHE_VARIABLE} "
+              "to a writable directory, or to 0", file=sys.stderr)
+        return
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    # Small programs too: jax-md's allocation runs op by op, each a compilation of its own.
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
 
 
 def _update_list(neighbors, positions):

@@ -1,5 +1,8 @@
 """`jaxcompact run` end to end: HDF5 layout, round trip, restart from a stored state."""
 
+import os
+import subprocess
+import sys
 import tomllib
 
 import h5py
@@ -140,3 +143,47 @@ def test_bad_initial_state_is_rejected(tmp_path, capsys):
     scene.write_text(f'n_particles = 40\ninitial_state = "{state}"\n')
     assert main(["run", str(scene), "--out", str(tmp_path / "o.h5")]) == 2
     assert "expected (40, 3)" in capsys.readouterr().err
+
+
+def test_profile_says_where_the_time_went(run_file, tmp_path, capsys):
+    scene, _ = run_file
+    assert main(["run", str(scene), "--out", str(tmp_path / "p.h5"), "--set", "friction=0.3",
+                 "--profile"]) == 0
+    text = capsys.readouterr().out.split("profile (wall-clock):\n", 1)[1]
+    seconds = {line[:56].strip(): float(line[56:].split(" s")[0]) for line in text.splitlines()}
+    phases = ["imports (Python, JAX, jaxcompact)",
+              "set-up (packing or state file, lists, first forces)", "step loop",
+              "final measures", "writing the run file"]
+    assert all(seconds[p] >= 0 for p in phases)
+    # The phases tile the run: they add up to the total, up to the printed rounding.
+    assert sum(seconds[p] for p in phases) <= seconds["total"] + 0.03
+    assert seconds["total"] - sum(seconds[p] for p in phases) < 0.5  # argument parsing only
+    chunks = seconds["first chunk, 500 steps, with compilation"] + \
+        seconds["later chunks, 1000 steps"]
+    assert chunks == pytest.approx(seconds["step loop"], abs=0.05)
+    assert 0 < seconds["outside the steady step loop (compilation included)"] <= \
+        seconds["total"]
+
+
+def test_compilation_cache_location_and_switch(tmp_path, monkeypatch):
+    from jaxcompact.simulation import CACHE_VARIABLE, compilation_cache_dir
+
+    monkeypatch.setenv(CACHE_VARIABLE, "0")
+    assert compilation_cache_dir() is None
+    monkeypatch.setenv(CACHE_VARIABLE, str(tmp_path / "c"))
+    assert compilation_cache_dir() == tmp_path / "c"
+    monkeypatch.delenv(CACHE_VARIABLE)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert compilation_cache_dir() == tmp_path / "xdg" / "jaxcompact" / "xla"
+    # In a fresh process the first compilation lands in the cache, unless switched off.
+    code = ("from jaxcompact.simulation import _jax\n"
+            "jax = _jax()\n"
+            "print(jax.jit(lambda x: 2.0 * x + 1.0)(jax.numpy.arange(3.0)))\n")
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    env["XDG_CACHE_HOME"] = str(tmp_path / "xdg")
+    subprocess.run([sys.executable, "-c", code], env={**env, CACHE_VARIABLE: "0"},
+                   check=True, capture_output=True)
+    assert not (tmp_path / "xdg").exists()
+    subprocess.run([sys.executable, "-c", code], env={**env, CACHE_VARIABLE: str(tmp_path / "on")},
+                   check=True, capture_output=True)
+    assert any((tmp_path / "on").iterdir()), "nothing was cached"
