@@ -258,17 +258,6 @@ class Scene:
         )
         _require("kinetic_pressure_mpa", c["kinetic_pressure_mpa"] >= 0, ">= 0",
                  c["kinetic_pressure_mpa"])
-        if not c["initial_state"]:
-            # Few spheres at a dense e_i make a box narrower than one sphere (N = 1 at
-            # e_i = 1.72: 0.96 d); say so here rather than fail later in the packing.
-            from .packing import MIN_GAP, box_for
-
-            side = float(min(box_for(c["n_particles"], c["initial_void_ratio"])))
-            if side < 1.0 + 2.0 * MIN_GAP:
-                raise SceneError("initial_void_ratio",
-                                 f"{c['initial_void_ratio']} gives {c['n_particles']} "
-                                 f"sphere(s) a box {side:.3f} d wide, too narrow for one "
-                                 "sphere: raise it, or place the spheres with initial_state")
         _require("diameter_m", c["diameter_m"] > 0, "> 0", c["diameter_m"])
         _require("density_kg_m3", c["density_kg_m3"] > 0, "> 0", c["density_kg_m3"])
         _require("walls", c["walls"] in ("pressure", "fixed"), '"pressure" or "fixed"', c["walls"])

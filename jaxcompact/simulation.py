@@ -220,6 +220,14 @@ def initial_configuration(scene: Scene) -> dict[str, np.ndarray]:
     if scene.initial_state:
         return read_initial_state(scene)
     box = packing.box_for(scene.n_particles, scene.initial_void_ratio)
+    if float(box.min()) < 1.0 + 2.0 * packing.MIN_GAP:
+        # Few spheres at a dense e_i make a box narrower than one sphere (N = 1 at
+        # e_i = 1.72: 0.962 d).  Checked here, not in the scene: a configuration given
+        # directly (tests, benchmarks) needs no packing.
+        raise SceneError("initial_void_ratio",
+                         f"{scene.initial_void_ratio} gives {scene.n_particles} sphere(s) a "
+                         f"box {float(box.min()):.3f} d wide, too narrow for one sphere: "
+                         "raise it, or place the spheres with initial_state")
     positions = packing.random_packing(scene.n_particles, box, seed=scene.seed)
     rng = np.random.default_rng([scene.seed, 1])
     speed = scene.reduced()["speed"]

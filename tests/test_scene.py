@@ -5,6 +5,7 @@ import re
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from jaxcompact.cli import main
@@ -279,12 +280,13 @@ def test_readme_key_table_agrees_with_the_scene_keys():
         assert f"{name} {' '.join(key_help(name).split())}" in flat, name
 
 
-def test_a_single_sphere_needs_a_box_that_holds_it(tmp_path):
+def test_a_single_sphere_needs_a_box_that_holds_it():
+    from jaxcompact.simulation import initial_configuration
+
+    lone = Scene.from_dict({"n_particles": 1})  # valid: a configuration may be given
     with pytest.raises(SceneError, match="0.962 d wide, too narrow for one sphere") as err:
-        Scene.from_dict({"n_particles": 1})
+        initial_configuration(lone)
     assert err.value.key == "initial_void_ratio"
-    assert Scene.from_dict({"n_particles": 1, "initial_void_ratio": 3.0}).n_particles == 1
-    # Placed by hand, any e_i is the user's business.
-    (tmp_path / "one.h5").write_bytes(b"")  # validation checks only that the file exists
-    placed = Scene.from_dict({"n_particles": 1, "initial_state": str(tmp_path / "one.h5")})
-    assert placed.n_particles == 1
+    config = initial_configuration(Scene.from_dict({"n_particles": 1,
+                                                    "initial_void_ratio": 3.0}))
+    assert config["positions"].shape == (1, 3) and np.all(config["box"] > 1.0)
