@@ -57,6 +57,19 @@ def shape_key(scene: Scene) -> tuple:
             scene.series_every)
 
 
+def _scene(item) -> Scene:
+    return item.scene if isinstance(item, Compaction) else item
+
+
+def _shape(item) -> tuple:
+    """shape_key of a scene, or of a prepared Compaction (whose box is its own)."""
+    if not isinstance(item, Compaction):
+        return shape_key(item)
+    scene = item.scene
+    return (scene.n_particles, scene.dtype, item.physics, tuple(np.round(item.box0, 9)),
+            scene.skin, scene.series_every)
+
+
 class Member:
     """One run occupying a slot: its scene, the per-run pieces and its samples."""
 
@@ -65,8 +78,8 @@ class Member:
         self.compaction = compaction
         self.samples: list[dict[str, Any]] = []
         self.started = started
-        self.rebuilds = 0
-        self.reallocations = 0
+        self.rebuilds = compaction.rebuilds  # a prepared compaction may have stepped already
+        self.reallocations = compaction.reallocations
         self.target = 0
         self.needs_wide = False  # it outran the batch's skin, which was widened for it
 
@@ -91,11 +104,13 @@ def _set_row(tree, i: int, row):
 class Batch:
     """Run ``scenes`` (all of one :func:`shape_key`) through ``width`` refilled slots.
 
+    An item may also be a prepared :class:`~jaxcompact.simulation.Compaction`, which then
+    goes on from its current state: that is how a single run is a batch of width 1.
     ``on_result(result)`` receives every finished run (done or failed) as soon as it ends;
     ``on_chunk(batch)`` is called after every chunk (progress).
     """
 
-    def __init__(self, scenes: Iterable[Scene], width: int,
+    def __init__(self, scenes: Iterable[Scene | Compaction], width: int,
                  on_result: Callable[[Result], None],
                  on_chunk: Callable[[Batch], None] | None = None,
                  capacity_multiplier: float = 1.25):
@@ -110,8 +125,8 @@ class Batch:
         self.pending = list(scenes)
         if not self.pending:
             raise ValueError("a batch needs at least one scene")
-        first = self.pending[0]
-        keys = {shape_key(s) for s in self.pending}
+        first = _scene(self.pending[0])
+        keys = {_shape(s) for s in self.pending}
         if len(keys) != 1:
             raise ValueError("scenes of one batch must share N, dtype, physics, box, skin "
                              "and series_every")
@@ -127,6 +142,8 @@ class Batch:
         self.series_every = first.series_every
         self.physics = Physics.for_scene(first)
         self.skin = self.base_skin = first.skin
+        if isinstance(self.pending[0], Compaction):  # it may have widened its skin already
+            self.skin = self.pending[0].skin
         self.skin_increases = 0
         self.box0 = None
         self.capacity = 0
@@ -145,18 +162,26 @@ class Batch:
         self._converged = _batched_converged()
 
     # --- building members -------------------------------------------------------------
-    def _new_member(self, scene: Scene) -> Member:
-        from .neighbors import remap_history
+    def _new_member(self, item: Scene | Compaction) -> Member:
+        from .neighbors import on_new_list
         from .simulation import initial_configuration
 
-        config = initial_configuration(scene)
-        if self.neighbor_fns is None:
-            self.box0 = np.asarray(config["box"], np.float64)
-            self.neighbor_fns = self._make_fns(self.box0, self.skin, self.capacity_multiplier)
-        compaction = Compaction(scene, configuration=config,
-                                capacity_multiplier=self.capacity_multiplier,
-                                neighbor_fns=self.neighbor_fns,
-                                neighbor_template=self.template)
+        if isinstance(item, Compaction):
+            compaction = item
+            if self.neighbor_fns is None:
+                self.box0 = compaction.box0
+                self.neighbor_fns = self._make_fns(self.box0, self.skin,
+                                                   self.capacity_multiplier)
+        else:
+            config = initial_configuration(item)
+            if self.neighbor_fns is None:
+                self.box0 = np.asarray(config["box"], np.float64)
+                self.neighbor_fns = self._make_fns(self.box0, self.skin,
+                                                   self.capacity_multiplier)
+            compaction = Compaction(item, configuration=config,
+                                    capacity_multiplier=self.capacity_multiplier,
+                                    neighbor_fns=self.neighbor_fns,
+                                    neighbor_template=self.template)
         compaction.skin = self.skin
         positions = compaction.state.positions
         if self.template is None:
@@ -170,12 +195,10 @@ class Batch:
             self._reallocate(extra=[positions])
             self._place_walls(compaction)  # at the near-wall width the reallocation chose
             fresh = _update_list(self.template, positions)
-        if compaction.state.history is not None:
-            # Only the width of its list changes; a restarted member's springs follow.
-            compaction.state = compaction.state._replace(history=remap_history(
-                compaction.neighbors.idx, fresh.idx, compaction.state.history))
+        compaction.state = on_new_list(compaction.state, compaction.neighbors.idx, fresh,
+                                       compaction.state.wall_slots)
         compaction.neighbors = fresh
-        return Member(scene, compaction, time.perf_counter())
+        return Member(compaction.scene, compaction, time.perf_counter())
 
     def _make_template(self, positions: list, at_least: int):
         """One allocated list whose structure (cell and slot capacities) every member's list
@@ -251,7 +274,7 @@ class Batch:
     def _reallocate(self, extra: list | None = None, grow: bool = True) -> None:
         """Every member on a fresh list of a new, larger template at its current positions
         (springs follow their partners); ``extra`` configurations must fit too."""
-        from .neighbors import remap_history
+        from .neighbors import on_new_list
         from .walls import near_wall_slots
 
         live = [i for i, m in enumerate(self.members) if m is not None] or [0]
@@ -274,10 +297,7 @@ class Batch:
             if self.wall_capacity is not None:
                 slots, _ = near_wall_slots(state.positions, state.walls, self.skin,
                                            self.wall_capacity)
-            states.append(state._replace(
-                history=remap_history(old.idx, fresh.idx, state.history),
-                reference_positions=state.positions, wall_slots=slots,
-                reference_walls=state.walls))
+            states.append(on_new_list(state, old.idx, fresh, slots))
             lists.append(fresh)
         self.states = _stack(states)
         self.neighbors = _stack(lists)
@@ -307,7 +327,7 @@ class Batch:
         self.neighbor_fns = self._make_fns(self.box0, self.skin, self.capacity_multiplier)
         self.advance = self._make_advance(self.physics, self.skin, self.width)
         self._reallocate(grow=False)
-        print(f"notice: a particle moved more than half the skin in one step; the batch's "
+        print(f"notice: a particle moved more than half the skin in one step; {self._whose} "
               f"skin widened to {self.skin:g} d", file=sys.stderr)
 
     def _narrow_skin(self) -> None:
@@ -321,7 +341,7 @@ class Batch:
         self.neighbor_fns = self._make_fns(self.box0, self.skin, self.capacity_multiplier)
         self.advance = self._make_advance(self.physics, self.skin, self.width)
         self._reallocate(grow=False)
-        print(f"notice: the runs that needed a wider skin have left; the batch's skin is "
+        print(f"notice: the runs that needed a wider skin have left; {self._whose} skin is "
               f"back to {self.skin:g} d", file=sys.stderr)
 
     # --- host loop --------------------------------------------------------------------
@@ -336,7 +356,7 @@ class Batch:
                 "step": int(step[i]),
                 "sim_time": int(step[i]) * float(self.params.dt[i]) * scene.time_unit_s,
                 "void_ratio": measure.void_ratio(w[3:] - w[:3], self.n),
-                "Z": 2.0 * int(count[i]) / self.n,
+                "Z": measure.mean_coordination(int(count[i]), self.n),
                 "kinetic": float(kinetic[i]),
                 "elastic": float(elastic[i]),
                 "walls": w,
@@ -352,7 +372,7 @@ class Batch:
         compaction.rebuilds = member.rebuilds
         compaction.reallocations = member.reallocations
         wall_time = time.perf_counter() - member.started
-        result = compaction._result(member.samples, reason, failure, wall_time)
+        result = compaction.result(member.samples, reason, failure, wall_time)
         self.members[i] = None
         self.finished += 1
         self.failed += bool(failure)
@@ -389,6 +409,10 @@ class Batch:
                     changed = True
             if not changed:
                 return
+
+    @property
+    def _whose(self) -> str:
+        return "the run's" if self.width == 1 else "the batch's"
 
     @property
     def running(self) -> int:

@@ -72,10 +72,12 @@ class _Timer:
         self.marks.append((name, time.perf_counter()))
 
     def __call__(self, info, final: bool = False) -> None:
+        now = time.perf_counter()
         if final:
-            self.mark("loop")
+            # The loop ends with its last chunk; the final measures come after it.
+            self.marks.append(("loop", self.chunks[-1][1] if self.chunks else now))
         else:
-            self.chunks.append((int(info["step"]), time.perf_counter()))
+            self.chunks.append((int(info["step"]), now))
         self.progress(info, final)
 
     def report(self, steps0: int) -> str:

@@ -442,6 +442,13 @@ def force_pdf(
 # ---------------------------------------------------------------------------------------
 
 
+def mean_coordination(n_contacts, n_particles: int) -> float:
+    """Z = 2 m / n: m particle-particle contacts (each pair once) among n particles,
+    rattlers included, wall contacts not.  The one definition: the time series, the stop
+    rule, :func:`coordination` and the sensitivity tools all count with it."""
+    return 2.0 * float(n_contacts) / n_particles
+
+
 def coordination(fn: ArrayLike, n_particles: int) -> dict[str, float]:
     """Coordination numbers from particle-particle normal forces.
 
@@ -473,8 +480,8 @@ def coordination(fn: ArrayLike, n_particles: int) -> dict[str, float]:
     n_minus = int(np.count_nonzero(forces < 0.0))
     n_contacts = int(forces.size)
     n_plus = n_contacts - n_minus
-    z_plus = 2.0 * n_plus / n_particles
-    z_minus = 2.0 * n_minus / n_particles
+    z_plus = mean_coordination(n_plus, n_particles)
+    z_minus = mean_coordination(n_minus, n_particles)
     return {
         # The sum rather than 2 m / n so that the identity holds to the last bit.
         "Z": z_plus + z_minus,

@@ -71,6 +71,16 @@ def make_neighbor_fns(box_lengths, skin: float, capacity_multiplier: float = 1.2
     )
 
 
+def on_new_list(state, old_idx, fresh, wall_slots):
+    """The state moved onto a new neighbour list ``fresh`` (built at its current positions)
+    and near-wall list ``wall_slots``: springs follow their partners, and the skin test's
+    reference positions and walls restart here.  Every change of list (reallocation, skin
+    widening, a member joining a batch) goes through this one function."""
+    return state._replace(history=remap_history(old_idx, fresh.idx, state.history),
+                          reference_positions=state.positions, wall_slots=wall_slots,
+                          reference_walls=state.walls)
+
+
 def remap_history(old_idx, new_idx, history):
     """Move each spring to the slot its partner occupies in the new list.
 

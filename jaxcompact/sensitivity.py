@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from . import measure
 from .scene import InputError, Scene
 
 #: Parameters one can differentiate by, with the exponents of (sigma_c, p, sigma_e) in the
@@ -272,7 +273,7 @@ def _coordination(positions: np.ndarray) -> float:
     from scipy.spatial import cKDTree
 
     pairs = cKDTree(positions).query_pairs(r=1.0, output_type="ndarray")
-    return 2.0 * len(pairs) / len(positions)
+    return measure.mean_coordination(len(pairs), len(positions))
 
 
 @dataclasses.dataclass

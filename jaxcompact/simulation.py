@@ -379,7 +379,7 @@ class Compaction:
         """Double the skin when a particle outruns skin/2 in one step (violent scenes such
         as sigma_c/sigma_e ~ 1); past MAX_SKIN the run fails rather than miss contacts."""
         from .integrate import make_advance
-        from .neighbors import make_neighbor_fns, remap_history
+        from .neighbors import make_neighbor_fns, on_new_list
 
         if self.skin >= MAX_SKIN:
             raise TooFast(
@@ -390,10 +390,8 @@ class Compaction:
         self.advance = make_advance(self.physics, self.skin)
         old, state = self.neighbors, self.state
         self.neighbors = self._allocate(state.positions)
-        history = remap_history(old.idx, self.neighbors.idx, state.history)
-        self.state = state._replace(history=history, reference_positions=state.positions,
-                                    wall_slots=self._wall_slots(state.positions, state.walls),
-                                    reference_walls=state.walls)
+        self.state = on_new_list(state, old.idx, self.neighbors,
+                                 self._wall_slots(state.positions, state.walls))
         self.skin_increases += 1
         print(f"notice: step {int(state.step)}: a particle moved more than half the skin in "
               f"one step; skin widened to {self.skin:g} d", file=sys.stderr)
@@ -415,7 +413,7 @@ class Compaction:
     def reallocate(self) -> None:
         """Fresh, larger neighbour and near-wall lists at the current positions; springs
         follow their partners."""
-        from .neighbors import remap_history
+        from .neighbors import on_new_list
 
         old = self.neighbors
         state = self.state
@@ -425,13 +423,11 @@ class Compaction:
             grown = max(math.ceil(GROWTH * old.idx.shape[1]), old.idx.shape[1] + 4)
             fresh = self._allocate(state.positions, at_least=grown)
         self.neighbors = fresh
-        history = remap_history(old.idx, self.neighbors.idx, state.history)
         slots = None
         if state.wall_slots is not None:
             slots = self._wall_slots(state.positions, state.walls,
                                      at_least=state.wall_slots.shape[0])
-        self.state = state._replace(history=history, reference_positions=state.positions,
-                                    wall_slots=slots, reference_walls=state.walls)
+        self.state = on_new_list(state, old.idx, fresh, slots)
         self.reallocations += 1
 
     def advance_steps(self, n_steps: int) -> None:
@@ -476,22 +472,6 @@ class Compaction:
         gaps, _ = nearest_walls(self.state.positions, self.state.walls)
         return int(np.sum(np.asarray(gaps) < 0))
 
-    def snapshot(self) -> dict[str, Any]:
-        state = self.state
-        walls = np.asarray(state.walls, np.float64)
-        lengths = walls[3:] - walls[:3]
-        n = self.scene.n_particles
-        contacts = self.pair_contacts()
-        return {
-            "step": int(state.step),
-            "sim_time": int(state.step) * float(self.params.dt) * self.scene.time_unit_s,
-            "void_ratio": measure.void_ratio(lengths, n),
-            "Z": 2.0 * len(contacts["i"]) / n,
-            "kinetic": float(state.kinetic),
-            "elastic": float(state.elastic),
-            "walls": walls,
-        }
-
     def converged(self) -> bool:
         """The energy stop test, evaluated exactly as inside the compiled loop."""
         from .integrate import converged
@@ -504,42 +484,33 @@ class Compaction:
 
     # --- the run ---------------------------------------------------------------------------
     def run(self, progress: Callable[..., None] | None = None) -> Result:
-        scene = self.scene
-        samples = [self.snapshot()]
-        failure = ""
-        reason = "max_steps"
-        started = time.perf_counter()
-        while True:
-            step = int(self.state.step)
-            if self.converged():
-                reason = "energy"
-                break
-            if scene.stop_rule == "stationary" and scene.stop_ratio > 0 and stationary(
-                    samples, scene.stationary_window, scene.stationary_tol):
-                reason = "stationary"
-                break
-            if step >= scene.max_steps:
-                break
-            try:
-                self.advance_steps(min(scene.series_every, scene.max_steps - step))
-            except TooFast as err:
-                failure = str(err)
-                break
-            if self.blown_up():
-                failure = f"non-finite energy at step {int(self.state.step)}"
-                break
-            samples.append(self.snapshot())
-            if progress is not None:
-                progress(samples[-1])
-            if not np.all(np.asarray(samples[-1]["walls"][3:] > samples[-1]["walls"][:3])):
-                failure = f"walls crossed at step {int(self.state.step)}"
-                break
-        wall_time = time.perf_counter() - started
-        if progress is not None:
-            progress(samples[-1], final=True)
-        return self._result(samples, "failed" if failure else reason, failure, wall_time)
+        """Integrate from the current state to the stop rules.  A single run is a batch of
+        width 1: ``batch.Batch`` owns the host loop (stop rules, failures, skin, sampling)
+        for single runs and campaigns alike, so the two cannot drift apart."""
+        from .batch import Batch  # batch builds on this module
 
-    def _result(self, samples, reason: str, failure: str, wall_time: float) -> Result:
+        results: list[Result] = []
+
+        def shown(batch) -> None:
+            member = batch.members[0]
+            if member is not None:
+                progress(member.samples[-1])
+
+        Batch([self], 1, results.append, shown if progress is not None else None,
+              capacity_multiplier=self.capacity_multiplier).run()
+        result = results[0]
+        if progress is not None:
+            series = result.series
+            progress({"step": int(series["step"][-1]), "sim_time": float(series["time"][-1]),
+                      "void_ratio": float(series["void_ratio"][-1]),
+                      "Z": float(series["Z"][-1]),
+                      "kinetic": float(series["kinetic_energy"][-1]),
+                      "elastic": float(series["elastic_energy"][-1])}, final=True)
+        return result
+
+    def result(self, samples, reason: str, failure: str, wall_time: float) -> Result:
+        """The run's record at its current state: scalars, series from ``samples``,
+        e(r/L) profile and final configuration (SI units)."""
         scene = self.scene
         d = scene.diameter_m
         n = scene.n_particles
