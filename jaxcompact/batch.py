@@ -38,12 +38,15 @@ from .simulation import (
 )
 
 
-def shape_key(scene: Scene) -> tuple:
-    """Scenes with equal keys can run in one batch (one compilation)."""
+def shape_key(scene: Scene, box=None) -> tuple:
+    """Scenes with equal keys can run in one batch (one compilation).  ``box``: the initial
+    box in d when it is already known (a prepared configuration)."""
     from . import packing
     from .contact import Physics
 
-    if scene.initial_state:
+    if box is not None:
+        box = tuple(np.round(np.asarray(box, np.float64), 9))
+    elif scene.initial_state:
         import h5py
 
         from .simulation import state_group
@@ -65,9 +68,7 @@ def _shape(item) -> tuple:
     """shape_key of a scene, or of a prepared Compaction (whose box is its own)."""
     if not isinstance(item, Compaction):
         return shape_key(item)
-    scene = item.scene
-    return (scene.n_particles, scene.dtype, item.physics, tuple(np.round(item.box0, 9)),
-            scene.skin, scene.series_every)
+    return shape_key(item.scene, item.box0)
 
 
 class Member:
