@@ -169,16 +169,13 @@ class Batch:
 
         if isinstance(item, Compaction):
             compaction = item
-            if self.neighbor_fns is None and compaction.skin == self.skin:
-                # Its own list is the template: no second allocation (1.7 s at N = 17 657).
+            if self.neighbor_fns is None:
+                # Its own list (at the batch's skin, taken from it) is the template: no
+                # second allocation (1.7 s at N = 17 657).
                 self.box0 = compaction.box0
                 self.neighbor_fns = compaction.neighbor_fns
                 self.template = compaction.neighbors
                 self.capacity = compaction.neighbors.idx.shape[1]
-            elif self.neighbor_fns is None:
-                self.box0 = compaction.box0
-                self.neighbor_fns = self._make_fns(self.box0, self.skin,
-                                                   self.capacity_multiplier)
         else:
             config = initial_configuration(item)
             if self.neighbor_fns is None:
