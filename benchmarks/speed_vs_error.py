@@ -103,7 +103,7 @@ def numerics_part(n: int, steps: int) -> None:
                 stop_ratio=0.0, max_steps=steps, series_every=steps)
     variants = [("reference dt 0.05 f64 skin 0.2", {})]
     variants += [(f"dt_factor {f:g}", {"dt_factor": f}) for f in (0.025, 0.1, 0.15)]
-    variants += [("float32", {"dtype": "float32"})]
+    variants += [("float32", {"dtype": "float32"}), ("mixed", {"dtype": "mixed"})]
     variants += [(f"skin {s:g}", {"skin": s}) for s in (0.1, 0.4)]
     # Chaos: another packing of the same scene is the noise floor of every comparison.
     variants += [("seed 2 (noise floor)", {"seed": 2})]

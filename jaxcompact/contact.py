@@ -34,6 +34,7 @@ class Physics(NamedTuple):
     moving_walls: bool = True  # pressure-driven walls; False: walls never move
     wall_friction: bool = True  # tangential springs between particles and walls
     predicted_damping: bool = True  # damping at predicted end-of-step velocities
+    pair_float32: bool = False  # dtype "mixed": the pair law in float32 after the overlap
 
     @property
     def rotation(self) -> bool:
@@ -51,7 +52,12 @@ class Physics(NamedTuple):
             moving_walls=scene.walls == "pressure",
             wall_friction=scene.wall_friction > 0,
             predicted_damping=scene.damping_velocity == "predicted",
+            pair_float32=scene.dtype == "mixed",
         )
+
+    def history_dtype(self, state_dtype):
+        """dtype of the pair springs: float32 under "mixed", else the state's."""
+        return jnp.float32 if self.pair_float32 else state_dtype
 
 
 class ContactParams(NamedTuple):

@@ -111,8 +111,21 @@ def pair_forces(positions, velocities, spins, idx, history, params, physics: Phy
     scatter, and the two evaluations are exact negatives of each other.  ``predicted``
     (N, 3), if given, are the velocities the damping uses (see :func:`contact_law`).
     Returns forces (N, 3), torques (N, 3) or None, the new history (3, M, N), energy.
+
+    With ``physics.pair_float32`` (dtype "mixed") the separations, distances and overlaps
+    are float64 and everything after the overlap (normal, velocities, springs, the law and
+    its sums) float32: the overlap is the one small difference of large numbers, and the
+    float32 law costs about 0.7 of the float64 one per step at N = 500 (docs: README
+    Performance).
     """
     gap, normal, partner, _ = pair_geometry(positions, idx)
+    law = contact_params(params)
+    if physics.pair_float32:
+        low = jnp.float32
+        gap, normal = gap.astype(low), tuple(c.astype(low) for c in normal)
+        velocities, spins = velocities.astype(low), spins.astype(low)
+        predicted = None if predicted is None else predicted.astype(low)
+        law = ContactParams(*(jnp.asarray(x, low) for x in law))
     v_rel = _pair_relative_velocity(velocities, spins, partner, normal, physics.friction)
     gap_rate = None
     if physics.damping and predicted is not None:
@@ -120,9 +133,14 @@ def pair_forces(positions, velocities, spins, idx, history, params, physics: Phy
         v_partner = _gather(v_cols, partner)
         gap_rate = -dot(tuple(v_cols[k][None, :] - v_partner[k] for k in range(3)), normal)
     force, torque, _, history, energy = _apply_law(
-        gap, normal, v_rel, history, contact_params(params), friction=physics.friction,
+        gap, normal, v_rel, history, law, friction=physics.friction,
         adhesion=physics.adhesion, damping=physics.damping, gap_rate=gap_rate)
-    return force, torque, history, 0.5 * energy
+    energy = 0.5 * energy
+    if physics.pair_float32:
+        dt = positions.dtype
+        force, energy = force.astype(dt), energy.astype(dt)
+        torque = None if torque is None else torque.astype(dt)
+    return force, torque, history, energy
 
 
 @functools.partial(jax.jit, static_argnums=3)

@@ -137,7 +137,8 @@ KEYS: dict[str, tuple[type | tuple[type, ...], Any, str]] = {
     "stationary_tol": ((int, float), 1.0e-3,
                        "relative range of e and Z allowed over the window, (0, 0.1]"),
     "max_steps": (int, 1_000_000, "step cap (>= 1)"),
-    "dtype": (str, "float64", '"float64" or "float32"'),
+    "dtype": (str, "float64", '"float64", "float32", or "mixed" (float64 state, positions and '
+              "overlaps; the pair contact law after the overlap in float32)"),
     "skin": ((int, float), 0.2, "neighbour-list skin in diameters, (0, 2]"),
     "series_every": (int, 1000, "steps between time-series samples (>= 1)"),
 }
@@ -274,8 +275,8 @@ class Scene:
         _require("stationary_tol", 0.0 < c["stationary_tol"] <= 0.1, "in (0, 0.1]",
                  c["stationary_tol"])
         _require("max_steps", c["max_steps"] >= 1, ">= 1", c["max_steps"])
-        _require("dtype", c["dtype"] in ("float32", "float64"), '"float32" or "float64"',
-                 c["dtype"])
+        _require("dtype", c["dtype"] in ("float32", "float64", "mixed"),
+                 '"float32", "float64" or "mixed"', c["dtype"])
         _require("skin", 0.0 < c["skin"] <= 2.0, "in (0, 2]", c["skin"])
         _require("series_every", c["series_every"] >= 1, ">= 1", c["series_every"])
         return cls(**c)

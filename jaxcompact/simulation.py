@@ -256,7 +256,7 @@ def _restored(state, config, idx, physics, dtype):
                              "not neighbours: the springs do not belong to these positions")
         history = np.zeros(state.history.shape)
         history[:, np.argmax(slots, axis=1), i] = springs[:, 2:].T
-        state = state._replace(history=jnp.asarray(history, dtype))
+        state = state._replace(history=jnp.asarray(history, state.history.dtype))
     walls = config.get("wall_springs")
     if state.wall_history is not None and walls is not None and len(walls):
         history = np.zeros((3, 3, n))
@@ -308,7 +308,7 @@ class Compaction:
 
         self.jax, self.jnp = jax, jnp
         self.scene = scene
-        self.dtype = jnp.float64 if scene.dtype == "float64" else jnp.float32
+        self.dtype = jnp.float32 if scene.dtype == "float32" else jnp.float64
         self.physics = Physics.for_scene(scene)
         self.params = Params.from_scene(scene, self.dtype)
         config = configuration if configuration is not None else initial_configuration(scene)
@@ -344,7 +344,8 @@ class Compaction:
             velocities=jnp.asarray(config["velocities"], dt),
             spins=jnp.asarray(config["spins"], dt) if rotation else zeros,
             forces=zeros, torques=zeros,
-            history=empty_history(self.neighbors.idx, dt) if friction else None,
+            history=(empty_history(self.neighbors.idx, self.physics.history_dtype(dt))
+                     if friction else None),
             wall_history=(jnp.zeros((3, 3, positions.shape[0]), dt)
                           if self.physics.wall_friction else None),
             walls=walls, wall_velocities=jnp.zeros(6, dt), wall_forces=jnp.zeros(6, dt),

@@ -46,7 +46,7 @@ def energy_error(system, dt_factor, dtype, horizon_steps_at_005, skin=0.3):
     return np.max(np.abs(errors)) / e0, np.array(contacts)
 
 
-@pytest.mark.parametrize("dtype", ["float64", "float32"])
+@pytest.mark.parametrize("dtype", ["float64", "float32", "mixed"])
 def test_energy_error_of_a_colliding_gas_is_bounded(dtype):
     # A wide skin: at 0.3 d the gas rebuilds its list every 9 steps and the rebuilds take
     # 80 % of the run; at 1 d still about 300 times, each one a chance to miss a contact.
@@ -55,7 +55,7 @@ def test_energy_error_of_a_colliding_gas_is_bounded(dtype):
     assert error < 1e-2
 
 
-@pytest.mark.parametrize("dtype", ["float64", "float32"])
+@pytest.mark.parametrize("dtype", ["float64", "float32", "mixed"])
 def test_energy_error_is_second_order_in_the_time_step(dtype):
     # Why not the gas: there every collision starts and ends at a random phase of the
     # step and adds its own O(dt^2) error of random sign, and the gas is chaotic, so the

@@ -43,7 +43,7 @@ BAD = [
     ("dt_factor", 0.0, "(0, 0.2]"),
     ("stop_ratio", -1e-7, "[0, 1)"),
     ("max_steps", 0, ">= 1"),
-    ("dtype", "float16", '"float32" or "float64"'),
+    ("dtype", "float16", '"float32", "float64" or "mixed"'),
     ("skin", 0.0, "(0, 2]"),
     ("series_every", 0, ">= 1"),
     ("stop_rule", "never", '"energy" or "stationary"'),
