@@ -3,13 +3,16 @@ the gain of refilling finished slots, and (optionally) the Dask executor.
 
     python benchmarks/sweep_throughput.py [--n 500] [--steps 3000] [--batches 1 4 16 64]
         [--dtype float64] [--refill-runs 16] [--skip-refill]
-        [--dask-workers 2 --dask-batch 8]
+        [--dask-workers 2 --dask-batch 8] [--set KEY=VALUE ...]
 
 Every run is a real compaction of the grid centre with its own seed and sigma_c (so the
 members differ), stop_ratio = 0 and a fixed step count, so runs per hour are comparable
 across B.  Compilation is timed separately (one small warm-up batch per B).  The refill
 comparison gives the runs step counts spread over a decade and times them (a) in one
 refilled batch and (b) as plain batches of B that each wait for their slowest member.
+``--set`` overrides scene keys of every run (TOML literals, as ``jaxcompact sweep --set``),
+e.g. the walls of a campaign; benchmarks/side_by_side.py runs this script against another
+revision of the package.
 """
 
 from __future__ import annotations
@@ -17,10 +20,14 @@ from __future__ import annotations
 import argparse
 import contextlib
 import time
+import tomllib
 
 import numpy as np
 
 from jaxcompact.scene import Scene
+
+#: Scene keys set with --set, applied to every run.
+EXTRA: dict = {}
 
 
 def scenes(count: int, n: int, steps, dtype: str, offset: int = 0) -> list[Scene]:
@@ -29,7 +36,7 @@ def scenes(count: int, n: int, steps, dtype: str, offset: int = 0) -> list[Scene
     return [Scene.from_dict({
         "n_particles": n, "sigma_c_mpa": float(sigma_c[i % len(sigma_c)]),
         "pressure_mpa": 0.1, "sigma_e_mpa": 1.0e4, "seed": offset + i, "stop_ratio": 0.0,
-        "max_steps": int(steps[i]), "dtype": dtype, "series_every": 1000})
+        "max_steps": int(steps[i]), "dtype": dtype, "series_every": 1000, **EXTRA})
         for i in range(count)]
 
 
@@ -115,7 +122,12 @@ def main() -> None:
     parser.add_argument("--skip-refill", action="store_true")
     parser.add_argument("--dask-workers", type=int, default=0)
     parser.add_argument("--dask-batch", type=int, default=1)
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="scene key of every run (TOML literal); may repeat")
     args = parser.parse_args()
+    for item in args.set:
+        key, _, value = item.partition("=")
+        EXTRA[key.strip()] = tomllib.loads(f"v = {value}")["v"]
     import jax
 
     print(f"devices: {jax.devices()}")
