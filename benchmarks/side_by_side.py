@@ -84,7 +84,7 @@ def measure(tree: Path, args: list[str], mode: str) -> float:
 
 def lammps_rate() -> float:
     code = (f"import sys; sys.path.insert(0, {str(HERE)!r}); "
-            "from peer_scene import run_lammps; "
+            "from peer_scene import lammps_available, run_lammps; lammps_available(); "
             "print(2000 * 2000 / run_lammps(2000, 2000) / 1e6)")
     out = subprocess.run(["taskset", "-c", "0", sys.executable, "-c", code], check=True,
                          capture_output=True, text=True).stdout

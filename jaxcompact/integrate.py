@@ -320,22 +320,22 @@ def make_batched_advance(physics: Physics, skin: float, batch: int):
 
 def _width_one(physics: Physics, skin: float):
     """The batched interface around :func:`make_advance` for a batch of one (a single run):
-    the same schedule and the same compiled program as an unbatched advance, with the slot
-    axis taken off and put back outside it (once per chunk), and none of the per-step
-    selects over the whole state that the vmapped program pays for members that may idle.
-    Measured on the peer scene (N = 17 657, float32): 9.6 ms per step through the vmapped
-    program against 5.8-7.4 ms unbatched."""
+    the same schedule as an unbatched advance, without the per-step selects over the
+    whole state that the vmapped program pays for members that may idle.  Measured on the
+    peer scene (N = 17 657, float32): 9.6 ms per step through the vmapped program against
+    5.8-7.4 ms unbatched.  The slot axis is taken off and put back inside the compiled
+    program: done eagerly, leaf by leaf, it cost 76 ms per chunk at N = 500 (9 % of a
+    3000-step run)."""
     single = make_advance(physics, skin)
     row = functools.partial(jax.tree_util.tree_map, lambda x: x[0])
     stack = functools.partial(jax.tree_util.tree_map, lambda x: x[None])
 
     def advance(states: State, neighbors, params: Params, n_steps):
-        state, nbrs, info = single(row(states), row(neighbors), row(params),
-                                   jnp.asarray(n_steps)[0])
+        state, nbrs, info = single(row(states), row(neighbors), row(params), n_steps[0])
         return stack(state), stack(nbrs), BatchInfo(info.overflow, info.rebuilds[None],
                                                     info.too_fast[None])
 
-    return advance
+    return jax.jit(advance)
 
 
 @functools.cache
