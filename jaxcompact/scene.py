@@ -101,7 +101,7 @@ KEYS: dict[str, tuple[type | tuple[type, ...], Any, str]] = {
     "kt_over_kn": ((int, float), 1.5, "tangential / normal stiffness k_t/k_n (> 0)"),
     "wall_mass_ratio": ((int, float), 96.0, "wall mass / particle mass m_w/m (> 0); with "
                         "wall_mass_rule = \"areal\" the ratio at the reference N = 17657"),
-    "wall_mass_rule": (str, "ratio", '"ratio" (every wall weighs wall_mass_ratio m) or '
+    "wall_mass_rule": (str, "areal", '"ratio" (every wall weighs wall_mass_ratio m) or '
                        '"areal" (the reference\'s wall mass per unit face area: '
                        "wall_mass_ratio m (N/17657)^(2/3))"),
     "initial_void_ratio": ((int, float), 1.72, "initial void ratio e_i in [1.2, 20]"),
@@ -112,9 +112,9 @@ KEYS: dict[str, tuple[type | tuple[type, ...], Any, str]] = {
     ),
     "initial_speed_m_s": ((int, float), None,
                           "initial speed v_k [m/s] (>= 0), instead of kinetic_pressure_mpa"),
-    "wall_adhesion": (bool, True, "whether particle-wall contacts carry the adhesion f_c"),
-    "wall_friction": ((int, float), None,
-                      "Coulomb friction of particle-wall contacts (>= 0); default: friction"),
+    "wall_adhesion": (bool, False, "whether particle-wall contacts carry the adhesion f_c"),
+    "wall_friction": ((int, float), 0.0,
+                      "Coulomb friction of particle-wall contacts (>= 0)"),
     "pair_damping_mass": (str, "reduced", '"reduced" (pair damping with m_i m_j/(m_i + m_j), '
                           'as the reference\'s code) or "particle" (with the particle mass m)'),
     "damping_velocity": (str, "predicted", '"predicted" (damping at the end-of-step velocity '
@@ -234,8 +234,6 @@ class Scene:
             _require("initial_speed_m_s", speed >= 0, ">= 0", speed)
             c["kinetic_pressure_mpa"] = kinetic_pressure(speed, c["density_kg_m3"],
                                                          c["initial_void_ratio"])
-        if c["wall_friction"] is None:
-            c["wall_friction"] = c["friction"]
         _require("n_particles", c["n_particles"] >= 1, ">= 1", c["n_particles"])
         _require("sigma_c_mpa", c["sigma_c_mpa"] >= 0, ">= 0", c["sigma_c_mpa"])
         _require("pressure_mpa", c["pressure_mpa"] > 0, "> 0", c["pressure_mpa"])

@@ -22,7 +22,8 @@ def test_sphere_sliding_on_a_frictionless_wall_keeps_its_tangential_speed():
     positions = [[0.5 - fc, 5.0, 5.0], [7.0, 5.0, 5.0]]
     velocities = [[0.0, v0, 0.0], [0.0, 0.0, 0.0]]
     sim = make_compaction(positions, velocities, [10.0, 10.0, 10.0], friction=0.4,
-                          wall_friction=0.0, dt_factor=0.05, **reduced_fc(fc))
+                          wall_adhesion=True, wall_friction=0.0, dt_factor=0.05,
+                          **reduced_fc(fc))
     assert sim.physics.friction and not sim.physics.wall_friction
     assert sim.state.wall_history is None  # no wall springs in the compiled program
     dt = float(sim.params.dt)
@@ -34,9 +35,13 @@ def test_sphere_sliding_on_a_frictionless_wall_keeps_its_tangential_speed():
     assert np.abs(np.asarray(sim.state.spins)).max() == 0.0
 
 
-def test_wall_friction_defaults_to_the_particle_friction():
-    assert Scene.from_dict({"friction": 0.3}).wall_friction == 0.3
-    assert Scene.from_dict({"friction": 0.3, "wall_friction": 0.0}).wall_friction == 0.0
+def test_walls_default_to_the_protocol_study_choice():
+    # docs/protocol.md: non-adhesive, frictionless walls of the areal wall mass, whatever
+    # the particles' friction.
+    scene = Scene.from_dict({"friction": 0.3, "sigma_c_mpa": 3.0})
+    assert (scene.wall_adhesion, scene.wall_friction, scene.wall_mass_rule) == (
+        False, 0.0, "areal")
+    assert Scene.from_dict({"friction": 0.3, "wall_friction": 0.3}).wall_friction == 0.3
     with pytest.raises(SceneError, match="wall_friction"):
         Scene.from_dict({"wall_friction": -0.1})
 
@@ -52,8 +57,8 @@ def test_areal_wall_mass_keeps_the_reference_mass_per_face_area():
     # The reference's range m_w/m = 24 ... 384 maps to about 2 ... 36 at N = 500.
     assert small.replace(wall_mass_ratio=24.0).wall_mass == pytest.approx(2.23, abs=0.01)
     assert small.replace(wall_mass_ratio=384.0).wall_mass == pytest.approx(35.7, abs=0.1)
-    fixed = Scene.from_dict({"n_particles": 500})
-    assert fixed.wall_mass_rule == "ratio" and fixed.wall_mass == 96.0
+    fixed = Scene.from_dict({"n_particles": 500, "wall_mass_rule": "ratio"})
+    assert fixed.wall_mass == 96.0
     with pytest.raises(SceneError, match="wall_mass_rule"):
         Scene.from_dict({"wall_mass_rule": "per-area"})
 
