@@ -93,7 +93,8 @@ def test_restart_continues_the_trajectory_of_a_straight_run(run_file, tmp_path):
     # Pressure walls, cohesion, particle and wall friction: springs, wall springs and wall
     # velocities must all come through the file.
     scene, _ = run_file
-    keys = ["--set", "friction=0.3", "--set", "stop_ratio=0.0", "--set", "seed=5"]
+    keys = ["--set", "friction=0.3", "--set", "wall_friction=0.3", "--set",
+            "wall_adhesion=true", "--set", "stop_ratio=0.0", "--set", "seed=5"]
     straight, first, second = (tmp_path / f"{name}.h5" for name in ("straight", "a", "b"))
     assert main(["run", str(scene), "--out", str(straight), "--set", "max_steps=2000",
                  *keys]) == 0
@@ -115,8 +116,9 @@ def test_restart_continues_the_trajectory_of_a_straight_run(run_file, tmp_path):
                                                              rel=1e-9)
     # A campaign's batch continues it the same way.
     batched = []
-    values = {**tomllib.loads(SCENE)["scene"], "friction": 0.3, "stop_ratio": 0.0, "seed": 5,
-              "max_steps": 1000, "initial_state": str(first)}
+    values = {**tomllib.loads(SCENE)["scene"], "friction": 0.3, "wall_friction": 0.3,
+              "wall_adhesion": True, "stop_ratio": 0.0, "seed": 5, "max_steps": 1000,
+              "initial_state": str(first)}
     Batch([Scene.from_dict(values)], 1, batched.append).run()
     np.testing.assert_allclose(batched[0].final["positions"], restarted["final"]["positions"],
                                rtol=0, atol=1e-9 * d)

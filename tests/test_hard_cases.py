@@ -21,8 +21,15 @@ EXTRA = [
 
 
 def run(keys):
+    # The walls these corners were measured with: adhesive, with the particles' friction,
+    # m_w/m = 96.  With the default walls (non-adhesive, frictionless, 1.4 m at N = 30; also
+    # with m_w/m = 96) the soft corner sigma_c/sigma_e = 0.8 outruns the widest skin at
+    # p = 0.01 and 1 MPa and fails with that reason, as it did at N = 500 in the first
+    # campaign; it is outside the rigid-particle range either way.
+    walls = dict(wall_adhesion=True, wall_friction=keys.get("friction", 0.4),
+                 wall_mass_rule="ratio")
     scene = Scene.from_dict(dict(n_particles=N, seed=2, max_steps=STEPS, series_every=1000,
-                                 **keys))
+                                 **walls, **keys))
     return scene, Compaction(scene).run()
 
 

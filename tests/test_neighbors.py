@@ -14,7 +14,9 @@ from jaxcompact.neighbors import remap_history
 from .conftest import make_compaction, reduced_fc
 from .test_energy import lattice_gas
 
+# Adhesive, frictional walls of 5 m: the near-wall list and its springs are under test.
 KEYS = dict(friction=0.4, walls="pressure", pressure_mpa=1e-3 * 1e4, wall_mass_ratio=5.0,
+            wall_mass_rule="ratio", wall_adhesion=True, wall_friction=0.4,
             **reduced_fc(0.005))
 
 

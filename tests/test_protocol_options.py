@@ -108,8 +108,8 @@ def _adhered_oscillation_error(dt_factor, fc=0.05, u0=0.02, periods=3, **keys):
     gap0 = -fc + u0
     sim = make_compaction([[0.5 + gap0, 5.0, 5.0], [7.0, 5.0, 5.0]],
                           [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]], [10.0, 10.0, 10.0],
-                          friction=0.0, alpha_n=ALPHA, dt_factor=dt_factor, **reduced_fc(fc),
-                          **keys)
+                          friction=0.0, alpha_n=ALPHA, dt_factor=dt_factor, wall_adhesion=True,
+                          **reduced_fc(fc), **keys)
     dt = float(sim.params.dt)
     w = math.sqrt(1 - ALPHA**2)
     steps = int(periods * 2 * math.pi / w / dt)

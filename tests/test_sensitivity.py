@@ -25,8 +25,12 @@ def packed():
     from a contact network (reduced configuration) rather than from a loose gas."""
     from jaxcompact.simulation import Compaction
 
+    # The walls of the first campaign (adhesive, frictional, m_w/m = 96): this packing's
+    # contact network holds over the horizon with them.
     scene = Scene.from_dict({"n_particles": 24, "sigma_c_mpa": 20.0, "pressure_mpa": 1.0,
-                             "seed": 4, "stop_ratio": 0.0, "max_steps": 3000})
+                             "seed": 4, "stop_ratio": 0.0, "max_steps": 3000,
+                             "wall_adhesion": True, "wall_friction": 0.4,
+                             "wall_mass_rule": "ratio"})
     sim = Compaction(scene)
     sim.advance_steps(3000)
     state = sim.state
@@ -106,7 +110,8 @@ def simulated_gap(v0: float, dt_factor: float, horizon: float):
     positions = [[0.5 - 1e-12, 5.0, 5.0], [7.0, 5.0, 5.0]]
     velocities = [[-v0, 0.0, 0.0], [0.0, 0.0, 0.0]]
     sim = make_compaction(positions, velocities, [10.0, 10.0, 10.0], friction=0.0,
-                          alpha_n=ALPHA, dt_factor=dt_factor, sigma_c_mpa=FC * 1.0e4)
+                          alpha_n=ALPHA, dt_factor=dt_factor, sigma_c_mpa=FC * 1.0e4,
+                          wall_adhesion=True)
     steps = int(round(horizon / float(sim.params.dt)))
     config = {"positions": np.asarray(positions), "velocities": np.asarray(velocities),
               "spins": np.zeros((2, 3)), "box": np.array([10.0, 10.0, 10.0])}

@@ -139,7 +139,8 @@ def test_sphere_sliding_on_a_wall_slows_to_rolling_at_five_sevenths():
     positions = [[0.5 - fc, 5.0, 5.0], [7.0, 5.0, 5.0]]
     velocities = [[0.0, v0, 0.0], [0.0, 0.0, 0.0]]
     sim = make_compaction(positions, velocities, [10.0, 10.0, 10.0], friction=mu,
-                          dt_factor=0.01, **reduced_fc(fc))
+                          wall_adhesion=True, wall_friction=mu, dt_factor=0.01,
+                          **reduced_fc(fc))
     dt = float(sim.params.dt)
     t_slide = 2 * v0 / (7 * mu * fc)
     speeds, spins = [], []

@@ -27,7 +27,9 @@ def impact(v0, fc, alpha, steps, dt_factor=DT_FACTOR, gap0=GAP0):
     """Gap of a lone sphere (N = 1) to the x_lo wall after each step."""
     positions = [[0.5 + gap0, 5.0, 5.0]]
     velocities = [[-v0, 0.0, 0.0]]
-    keys = dict(friction=0.0, alpha_n=alpha, dt_factor=dt_factor, **reduced_fc(fc))
+    # SPEC's wall collision carries f_c: an adhesive wall.
+    keys = dict(friction=0.0, alpha_n=alpha, dt_factor=dt_factor, wall_adhesion=True,
+                **reduced_fc(fc))
     sim = make_compaction(positions, velocities, [10.0, 10.0, 10.0], **keys)
     gaps, speeds = [], []
     for _ in range(steps):

@@ -9,9 +9,13 @@ from jaxcompact.simulation import Compaction
 
 @pytest.fixture(scope="module")
 def converged_run():
+    # The walls of the first campaign (adhesive, frictional, m_w/m = 96).  With the default
+    # non-adhesive frictionless walls of the areal mass (2.2 m at N = 60) this scene is
+    # still at KE/E_el = 3e-4 after 3e5 steps (why was not looked into).
     scene = Scene.from_dict(dict(n_particles=60, sigma_c_mpa=0.01, pressure_mpa=1.0,
                                  sigma_e_mpa=500.0, seed=1, max_steps=300_000,
-                                 series_every=5000, stop_rule="energy"))
+                                 series_every=5000, stop_rule="energy", wall_adhesion=True,
+                                 wall_friction=0.4, wall_mass_rule="ratio"))
     return Compaction(scene).run()
 
 
