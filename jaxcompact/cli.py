@@ -263,6 +263,14 @@ def _cell(value, width: int, fmt: str = "{:.5g}") -> str:
     return f"{text:>{width}s}"
 
 
+def cmd_merge(args) -> int:
+    from .store import merge_campaigns
+
+    added = merge_campaigns(args.out, args.files)
+    print(f"merged {added} run(s) into {args.out}")
+    return 0
+
+
 def cmd_show(args) -> int:
     from .store import read_runs
 
@@ -475,8 +483,9 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("sweep", help="sweep TOML file")
     sweep.add_argument("--out", required=True, help="campaign HDF5 file (created or resumed)")
     sweep.add_argument("--batch", type=int, default=16,
-                       help="slots per compiled batch (default 16; on a CPU small batches "
-                            "are as fast, on a GPU use hundreds)")
+                       help="slots per compiled batch (default 16; on a CPU, 1 with one "
+                            "pinned process per core is fastest at N = 500 (README, "
+                            "Performance); on a GPU use hundreds)")
     sweep.add_argument("--executor", choices=("local", "dask"), default="local",
                        help="local: in this process, the batch split over all local JAX "
                             "devices; dask: batches as tasks on a Dask cluster")
@@ -574,6 +583,15 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("--run", default=None, metavar="ID", help="the run to export")
     export.add_argument("--vtk", required=True, metavar="DIR", help="output folder")
     export.set_defaults(func=cmd_export)
+    merge = sub.add_parser(
+        "merge", help="fold campaign files of one sweep file into one",
+        description="Add the runs of FILE... to OUT (created if missing): pieces of one sweep "
+                    "file run apart, e.g. one --only slice per core, each with its own --out. "
+                    "Runs OUT already holds are kept; files of different sweep files are "
+                    "refused. Exit code 2: bad input.")
+    merge.add_argument("out", help="campaign HDF5 file to write (created or extended)")
+    merge.add_argument("files", nargs="+", help="campaign HDF5 files to fold in")
+    merge.set_defaults(func=cmd_merge)
     show = sub.add_parser(
         "show", help="print a table of the runs in an HDF5 file",
         description="Print one line per run of a run or campaign file (unmerged parts of a "

@@ -257,6 +257,56 @@ class CampaignStore:
         self.close()
 
 
+def merge_campaigns(out: str | Path, sources) -> int:
+    """Fold the runs of campaign files ``sources`` (pieces of one sweep file run apart, for
+    example one ``--only`` slice per core) into ``out``; returns how many runs were added.
+
+    A run already in ``out`` is kept as it is (a run id names one scene, so both copies are
+    the same scene).  Sources must come from a sweep file of the same name as ``out``'s.
+    ``out`` is written like a sweep writes it: under its lock, as a complete new copy."""
+    import h5py
+
+    out = Path(out)
+    names = {}
+    for path in [out, *sources] if out.exists() else list(sources):
+        path = Path(path)
+        if not path.exists():
+            raise InputError(f"file {path}", "does not exist")
+        with h5py.File(path, "r") as fh:
+            names[path] = str(fh.attrs.get("campaign", ""))
+            if "runs" not in fh:
+                raise InputError(f"file {path}", "holds no runs group: not a campaign file")
+    if len(set(names.values())) > 1:
+        listed = ", ".join(f"{p} ({n or 'unnamed'})" for p, n in names.items())
+        raise InputError("merge", f"the files come from different sweep files: {listed}")
+    attrs = {}
+    with h5py.File(Path(sources[0]), "r") as fh:
+        for key in ("campaign", "campaign_toml"):
+            if key in fh.attrs:
+                attrs[key] = fh.attrs[key]
+    store = CampaignStore(out, attrs)
+    try:
+        have = set(store.statuses)
+        store.parts.mkdir(exist_ok=True)
+        added = 0
+        for path in sources:
+            with h5py.File(path, "r") as src:
+                for rid, group in src["runs"].items():
+                    if rid in have:
+                        continue
+                    tmp = store.parts / f".{rid}.tmp-{os.getpid()}"
+                    with h5py.File(tmp, "w") as part:
+                        part.attrs["schema_version"] = SCHEMA_VERSION
+                        src.copy(group, part.create_group("runs"), name=rid)
+                    _fsync(tmp)
+                    os.replace(tmp, store.parts / f"{rid}.h5")
+                    have.add(rid)
+                    added += 1
+    finally:
+        store.close()
+    return added
+
+
 def run_statuses(path: str | Path) -> dict[str, str]:
     """run_id -> status of every run in a campaign file and its unmerged parts."""
     return {rid: attrs["status"] for rid, attrs in run_attributes(path, ("status",)).items()}

@@ -494,3 +494,37 @@ def test_only_selects_a_slice_of_the_sweep_file(tmp_path):
     assert main(["sweep", str(path), "--out", str(tmp_path / "x.h5"),
                  "--only", "n_particles=500"]) == 2
     assert not (tmp_path / "x.h5").exists()
+
+
+def test_merge_folds_pieces_of_one_sweep_file_into_one(tmp_path, capsys):
+    from jaxcompact.cli import main
+    from jaxcompact.store import CampaignStore, read_runs, run_id
+
+    def piece(name, seeds, campaign="t"):
+        with CampaignStore(tmp_path / name, {"campaign": campaign,
+                                             "campaign_toml": "[scene]\n"}) as store:
+            for seed in seeds:
+                store.add(_fake_result(seed))
+        return str(tmp_path / name)
+
+    a, b = piece("a.h5", [1, 2]), piece("b.h5", [2, 3])
+    out = tmp_path / "all.h5"
+    assert main(["merge", str(out), a, b]) == 0
+    assert "merged 3 run(s)" in capsys.readouterr().out
+    runs = read_runs(out)
+    assert set(runs) == {run_id(_fake_result(s).scene) for s in (1, 2, 3)}
+    assert runs[run_id(_fake_result(3).scene)]["attrs"]["void_ratio"] == 4.0
+    with h5py.File(out, "r") as fh:
+        assert fh.attrs["campaign"] == "t"
+    # Again: nothing new.  Into an existing piece: only what it lacks.
+    assert main(["merge", str(out), a, b]) == 0
+    assert "merged 0 run(s)" in capsys.readouterr().out
+    assert main(["merge", a, b]) == 0
+    assert "merged 1 run(s)" in capsys.readouterr().out
+    assert len(read_runs(a)) == 3
+    # Pieces of another sweep file are refused, and nothing is written.
+    other = piece("other.h5", [7], campaign="u")
+    assert main(["merge", str(out), other]) == 2
+    assert "different sweep files" in capsys.readouterr().err
+    assert len(read_runs(out)) == 3
+    assert not list(tmp_path.glob("*.lock"))
