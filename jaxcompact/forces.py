@@ -114,9 +114,9 @@ def pair_forces(positions, velocities, spins, idx, history, params, physics: Phy
 
     With ``physics.pair_float32`` (dtype "mixed") the separations, distances and overlaps
     are float64 and everything after the overlap (normal, velocities, springs, the law and
-    its sums) float32: the overlap is the one small difference of large numbers, and the
-    float32 law costs about 0.7 of the float64 one per step at N = 500 (docs: README
-    Performance).
+    its sums) float32: the overlap is the one small difference of large numbers.  At
+    N = 500 a step costs 0.70-0.75 of float64's in a batch of 8, about 0.9 for a run alone
+    (README, Performance).
     """
     gap, normal, partner, _ = pair_geometry(positions, idx)
     law = contact_params(params)

@@ -180,22 +180,27 @@ class CampaignStore:
 
     def add(self, result) -> str:
         """Persist one finished run (atomically); returns its run id."""
-        import h5py
 
         rid = run_id(result.scene)
-        self.parts.mkdir(exist_ok=True)
-        target = self.parts / f"{rid}.h5"
-        tmp = self.parts / f".{rid}.tmp-{os.getpid()}"
-        with h5py.File(tmp, "w") as fh:
-            fh.attrs["schema_version"] = SCHEMA_VERSION
-            write_run(fh.create_group("runs").create_group(rid), result,
-                      self.with_configuration)
-        _fsync(tmp)
-        os.replace(tmp, target)
+        self.write_part(rid, lambda runs: write_run(runs.create_group(rid), result,
+                                                    self.with_configuration))
         self.statuses[rid] = result.scalars["status"]
         if self._clock() - self._last_merge > self.merge_every_s:
             self.merge()
         return rid
+
+    def write_part(self, rid: str, fill) -> None:
+        """Write run ``rid`` whole as its own part file (a temporary name, fsync, rename);
+        ``fill(runs)`` writes the run's group into the part's ``runs`` group."""
+        import h5py
+
+        self.parts.mkdir(exist_ok=True)
+        tmp = self.parts / f".{rid}.tmp-{os.getpid()}"
+        with h5py.File(tmp, "w") as fh:
+            fh.attrs["schema_version"] = SCHEMA_VERSION
+            fill(fh.create_group("runs"))
+        _fsync(tmp)
+        os.replace(tmp, self.parts / f"{rid}.h5")
 
     def merge(self) -> None:
         """Fold every part into the campaign file (a new complete copy, then a rename)."""
@@ -287,19 +292,14 @@ def merge_campaigns(out: str | Path, sources) -> int:
     store = CampaignStore(out, attrs)
     try:
         have = set(store.statuses)
-        store.parts.mkdir(exist_ok=True)
         added = 0
         for path in sources:
             with h5py.File(path, "r") as src:
                 for rid, group in src["runs"].items():
                     if rid in have:
                         continue
-                    tmp = store.parts / f".{rid}.tmp-{os.getpid()}"
-                    with h5py.File(tmp, "w") as part:
-                        part.attrs["schema_version"] = SCHEMA_VERSION
-                        src.copy(group, part.create_group("runs"), name=rid)
-                    _fsync(tmp)
-                    os.replace(tmp, store.parts / f"{rid}.h5")
+                    store.write_part(rid, lambda runs, g=group, r=rid: src.copy(g, runs,
+                                                                                name=r))
                     have.add(rid)
                     added += 1
     finally:
