@@ -314,9 +314,13 @@ def _analyse(args):
         raise InputError("--level", f"must be in (0, 1), got {args.level}")
     if args.gamma is not None and not math.isfinite(args.gamma):
         raise InputError("--gamma", f"must be a finite number, got {args.gamma}")
-    runs = read_runs(args.file)
+    runs: dict = {}
+    for path in args.file:
+        # A run id names one scene, so a run held by two files is the same run: kept once.
+        for rid, run in read_runs(path).items():
+            runs.setdefault(rid, run)
     if not runs:
-        raise ValueError(f"{args.file} holds no runs")
+        raise ValueError(f"{', '.join(args.file)} hold(s) no runs")
     return runs, analyse(runs, p_ref_mpa=args.p_ref, include_unconverged=args.include_unconverged,
                          bootstrap=args.bootstrap, level=args.level, measure=args.measure,
                          gamma=args.gamma)
@@ -546,7 +550,10 @@ def build_parser() -> argparse.ArgumentParser:
                              "runs are shown, never used in fits: failed, not converged, "
                              "sigma_c/sigma_e > 0.05, outliers of the joint fit). Exit code 2: "
                              "bad input.")
-        cmd.add_argument("file", help="campaign (or run) HDF5 file")
+        cmd.add_argument("file", nargs="+",
+                         help="campaign (or run) HDF5 file(s); several are analysed as one set "
+                              "of runs, e.g. the main grid with its damping, wall-mass and "
+                              "initial-void families (a run in two files counts once)")
         cmd.add_argument("--p-ref", type=float, default=0.01, metavar="MPA",
                          help="reference pressure p_Delta of the e_max law (default 0.01 MPa; "
                               "the fitted curve does not depend on it)")

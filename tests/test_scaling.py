@@ -207,3 +207,21 @@ def test_an_unbounded_z_step_position_is_inf_not_an_error():
     out = _uncentre_z([1.0, 2.0, 3.0, 800.0, 0.5], 2.0)
     assert out["x_0"] == math.inf and out["gamma"] == 0.5
     assert _uncentre_z([1.0, 2.0, 3.0, 1.0, 0.5], 2.0)["x_0"] == pytest.approx(math.exp(2.0))
+
+
+def test_fit_reads_several_files_as_one_set_of_runs(tmp_path):
+    """The main grid and a family in files of their own: fitting both equals fitting one
+    file holding every run, and a run held by both files counts once."""
+    runs = campaigns.runs_for(campaigns.TRUTHS["a"], np.random.default_rng(3))
+    ids = sorted(runs)
+    first = {rid: runs[rid] for rid in ids[: len(ids) // 2 + 5]}
+    second = {rid: runs[rid] for rid in ids[len(ids) // 2:]}  # 5 runs in both
+    paths = [tmp_path / "first.h5", tmp_path / "second.h5"]
+    for path, part in zip(paths, (first, second), strict=True):
+        campaigns.write(path, part)
+    whole = _fit_json(tmp_path, runs, "--bootstrap", "20")
+    out = tmp_path / "pieces.json"
+    assert cli.main(["fit", *map(str, paths), "--json", str(out), "--bootstrap", "20"]) == 0
+    pieces = json.loads(out.read_text())
+    assert pieces["n_runs"] == len(runs)
+    assert pieces == whole
