@@ -264,9 +264,13 @@ def _cell(value, width: int, fmt: str = "{:.5g}") -> str:
 
 
 def cmd_merge(args) -> int:
-    from .store import merge_campaigns
+    from .store import StoreLocked, merge_campaigns
 
-    added = merge_campaigns(args.out, args.files)
+    try:
+        added = merge_campaigns(args.out, args.files)
+    except StoreLocked as err:
+        print(f"jaxcompact: error: {err}", file=sys.stderr)
+        return 2
     print(f"merged {added} run(s) into {args.out}")
     return 0
 

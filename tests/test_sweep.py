@@ -528,3 +528,17 @@ def test_merge_folds_pieces_of_one_sweep_file_into_one(tmp_path, capsys):
     assert "different sweep files" in capsys.readouterr().err
     assert len(read_runs(out)) == 3
     assert not list(tmp_path.glob("*.lock"))
+    # A piece whose last run is still a part file (its sweep was killed before merging):
+    # the part is folded in, and a piece that a sweep is writing now is refused.
+    store = CampaignStore(tmp_path / "killed.h5", {"campaign": "t", "campaign_toml": "x"},
+                          merge_every_s=1e9)
+    store.add(_fake_result(4))
+    store.add(_fake_result(5))
+    assert (tmp_path / "killed.h5.parts").exists()
+    assert main(["merge", str(out), str(tmp_path / "killed.h5")]) == 2
+    assert "being written" in capsys.readouterr().err
+    store._lock.close()  # the kill: the lock goes, the part files stay
+    (tmp_path / "killed.h5.lock").unlink()
+    assert main(["merge", str(out), str(tmp_path / "killed.h5")]) == 0
+    assert "merged 2 run(s)" in capsys.readouterr().out
+    assert len(read_runs(out)) == 5
