@@ -279,19 +279,28 @@ def cmd_show(args) -> int:
     from .store import read_runs
 
     runs = read_runs(args.file)
-
-    def order(item):
-        attrs = item[1]["attrs"]
-        return tuple(attrs.get(k, 0) for k in ("n_particles", "sigma_c_mpa", "pressure_mpa",
-                                                "sigma_e_mpa", "seed")) + (item[0],)
-
-    rows = [(rid, run["attrs"]) for rid, run in sorted(runs.items(), key=order)]
-    sizes = sorted({attrs.get("n_particles") for _, attrs in rows}, key=str)
     if args.wide:
         columns = [(c, c, max(len(c), 11), "{:.5g}") for c in WIDE_COLUMNS]
     else:
         # One N for the whole file is said once, above the table, not in every row.
+        sizes = {run["attrs"].get("n_particles") for run in runs.values()}
         columns = [c for c in SHOW_COLUMNS if c[0] != "N" or len(sizes) > 1]
+    # A family's runs differ from the main grid's in a key no column shows (alpha_n,
+    # wall_mass_ratio, initial_void_ratio, seed, ...): each key that varies gets one.
+    shown = {c[1] for c in columns}
+    varying = [k for k in KEYS if k not in shown and len(
+        {repr(run["attrs"].get(k)) for run in runs.values()}) > 1]
+    columns[3:3] = [(k, k, max(len(k), 7), "{:.4g}") for k in varying]
+
+    def order(item):
+        attrs = item[1]["attrs"]
+        keys = ("n_particles", "sigma_c_mpa", "pressure_mpa", "sigma_e_mpa", *varying, "seed")
+        # Numbers sort as numbers, anything else (text, absent) after them as text.
+        return tuple((0, v, "") if isinstance(v := attrs.get(k, 0), int | float) else
+                     (1, 0, str(v)) for k in keys) + (item[0],)
+
+    rows = [(rid, run["attrs"]) for rid, run in sorted(runs.items(), key=order)]
+    sizes = sorted({attrs.get("n_particles") for _, attrs in rows}, key=str)
     print("run_id           " + " ".join(f"{h:>{w}s}" for h, _, w, _ in columns))
     for rid, attrs in rows:
         print(f"{rid:<16s} " + " ".join(_cell(attrs.get(a, ""), w, f) for _, a, w, f in columns))

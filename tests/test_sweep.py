@@ -496,6 +496,25 @@ def test_only_selects_a_slice_of_the_sweep_file(tmp_path):
     assert not (tmp_path / "x.h5").exists()
 
 
+def test_show_gives_a_column_to_each_key_that_varies(tmp_path, capsys):
+    """A family's file (here: two wall masses) would otherwise print rows that look alike."""
+    from jaxcompact.cli import main
+    from jaxcompact.simulation import Result
+    from jaxcompact.store import CampaignStore
+
+    with CampaignStore(tmp_path / "w.h5", {"campaign": "w"}) as store:
+        for ratio in (384.0, 24.0):
+            scene = Scene.from_dict({"n_particles": 10, "wall_mass_ratio": ratio})
+            store.add(Result(scene, {"void_ratio": ratio / 100, "status": "done", "steps": 3},
+                             {"step": np.arange(3)}, {}, {"box_m": np.ones(3)}))
+    assert main(["show", str(tmp_path / "w.h5")]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    header = lines[0].split()
+    assert header[:5] == ["run_id", "sigma_c", "p", "sigma_e", "wall_mass_ratio"]
+    assert [line.split()[4] for line in lines[1:3]] == ["24", "384"]  # sorted by it
+    assert "seed" not in header  # the same in both runs
+
+
 def test_merge_folds_pieces_of_one_sweep_file_into_one(tmp_path, capsys):
     from jaxcompact.cli import main
     from jaxcompact.store import CampaignStore, read_runs, run_id
