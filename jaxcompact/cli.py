@@ -279,11 +279,11 @@ def cmd_show(args) -> int:
     from .store import read_runs
 
     runs = read_runs(args.file)
+    sizes = sorted({run["attrs"].get("n_particles") for run in runs.values()}, key=str)
     if args.wide:
         columns = [(c, c, max(len(c), 11), "{:.5g}") for c in WIDE_COLUMNS]
     else:
         # One N for the whole file is said once, above the table, not in every row.
-        sizes = {run["attrs"].get("n_particles") for run in runs.values()}
         columns = [c for c in SHOW_COLUMNS if c[0] != "N" or len(sizes) > 1]
     # A family's runs differ from the main grid's in a key no column shows (alpha_n,
     # wall_mass_ratio, initial_void_ratio, seed, ...): each key that varies gets one.
@@ -300,7 +300,6 @@ def cmd_show(args) -> int:
                      (1, 0, str(v)) for k in keys) + (item[0],)
 
     rows = [(rid, run["attrs"]) for rid, run in sorted(runs.items(), key=order)]
-    sizes = sorted({attrs.get("n_particles") for _, attrs in rows}, key=str)
     print("run_id           " + " ".join(f"{h:>{w}s}" for h, _, w, _ in columns))
     for rid, attrs in rows:
         print(f"{rid:<16s} " + " ".join(_cell(attrs.get(a, ""), w, f) for _, a, w, f in columns))

@@ -281,15 +281,15 @@ def merge_campaigns(out: str | Path, sources) -> int:
             names[path] = str(fh.attrs.get("campaign", ""))
             if "runs" not in fh:
                 raise InputError(f"file {path}", "holds no runs group: not a campaign file")
+    if len(set(names.values())) > 1:
+        listed = ", ".join(f"{p} ({n or 'unnamed'})" for p, n in names.items())
+        raise InputError("merge", f"the files come from different sweep files: {listed}")
     for path in sources:
         # A killed (or running) sweep's last runs are still part files beside its file:
         # folded in under the piece's own lock first, which also refuses a piece that a
         # sweep is writing now.
         if Path(str(path) + ".parts").exists():
             CampaignStore(path).close()
-    if len(set(names.values())) > 1:
-        listed = ", ".join(f"{p} ({n or 'unnamed'})" for p, n in names.items())
-        raise InputError("merge", f"the files come from different sweep files: {listed}")
     attrs = {}
     with h5py.File(Path(sources[0]), "r") as fh:
         for key in ("campaign", "campaign_toml"):
