@@ -327,10 +327,15 @@ def _analyse(args):
     if args.gamma is not None and not math.isfinite(args.gamma):
         raise InputError("--gamma", f"must be a finite number, got {args.gamma}")
     runs: dict = {}
+    shared = 0
     for path in args.file:
         # A run id names one scene, so a run held by two files is the same run: kept once.
         for rid, run in read_runs(path).items():
+            shared += rid in runs
             runs.setdefault(rid, run)
+    if shared:
+        print(f"notice: {shared} run(s) are held by more than one file; the first file's copy "
+              "is used", file=sys.stderr)
     if not runs:
         raise ValueError(f"{', '.join(args.file)} hold(s) no runs")
     return runs, analyse(runs, p_ref_mpa=args.p_ref, include_unconverged=args.include_unconverged,

@@ -209,7 +209,7 @@ def test_an_unbounded_z_step_position_is_inf_not_an_error():
     assert _uncentre_z([1.0, 2.0, 3.0, 1.0, 0.5], 2.0)["x_0"] == pytest.approx(math.exp(2.0))
 
 
-def test_fit_reads_several_files_as_one_set_of_runs(tmp_path):
+def test_fit_reads_several_files_as_one_set_of_runs(tmp_path, capsys):
     """The main grid and a family in files of their own: fitting both equals fitting one
     file holding every run, and a run held by both files counts once."""
     runs = campaigns.runs_for(campaigns.TRUTHS["a"], np.random.default_rng(3))
@@ -221,7 +221,9 @@ def test_fit_reads_several_files_as_one_set_of_runs(tmp_path):
         campaigns.write(path, part)
     whole = _fit_json(tmp_path, runs, "--bootstrap", "20")
     out = tmp_path / "pieces.json"
+    capsys.readouterr()
     assert cli.main(["fit", *map(str, paths), "--json", str(out), "--bootstrap", "20"]) == 0
+    assert "5 run(s) are held by more than one file" in capsys.readouterr().err
     pieces = json.loads(out.read_text())
     assert pieces["n_runs"] == len(runs)
     assert pieces == whole
