@@ -189,7 +189,9 @@ class Batch:
         compaction.skin = self.skin
         positions = compaction.state.positions
         if self.template is None:
-            self.template = self._make_template([positions], 0)
+            # Its own list, allocated at these positions, is the template.
+            self.template = compaction.neighbors
+            self.capacity = compaction.neighbors.idx.shape[1]
         # The walls first: a wider near-wall list reallocates every member onto a new
         # template, and the member's own list must come from that one (a list of the old
         # template carries other cell-list functions and cannot be stacked with them).
@@ -338,7 +340,7 @@ class Batch:
         """Back to the scenes' own skin once every member that needed a wider one has left:
         a wide skin multiplies every member's pair work, about as (1 + skin)^3, and the
         slots are refilled with runs that do not need it."""
-        if self.skin == self.base_skin or self.states is None or any(
+        if self.skin == self.base_skin or self.states is None or self.running == 0 or any(
                 m is not None and m.needs_wide for m in self.members):
             return
         self.skin = self.base_skin
@@ -398,8 +400,26 @@ class Batch:
             return False
         return True
 
+    def _start_afresh(self) -> None:
+        """Forget the lists and skin of runs that have all left: the next member starts on
+        its own lists at the scenes' skin, exactly as that run alone would.  Lists kept
+        from earlier runs are at least as wide as the widest of them (a dense run leaves
+        2-3x the slots), and a list's width changes the order of the slot sums: rounding
+        that grows in a chaotic run, so a sweep point rerun alone would not be the same
+        run.  At width 1 this happens between every two runs."""
+        if self.skin != self.base_skin:
+            self.skin = self.base_skin
+            self.neighbor_fns = None
+            self.advance = self._make_advance(self.physics, self.skin, self.width)
+        self.template = None
+        self.capacity = 0
+        self.wall_capacity = 0
+        self.states = self.neighbors = self.params = None
+
     def _fill(self) -> None:
         while True:
+            if self.states is not None and self.running == 0 and self.pending:
+                self._start_afresh()
             changed = False
             for i in range(self.width):
                 if self.members[i] is None and self.pending:

@@ -92,6 +92,29 @@ def test_one_compilation_per_shape(runs):
         assert traces == 1
 
 
+def test_a_run_in_a_batch_of_one_is_the_run_alone_whatever_ran_before(runs):
+    """At width 1 each run starts on its own lists, as a run alone does, not on lists sized
+    by the runs before it in the process: a list's width changes the order of the slot sums,
+    and rounding then grows in a chaotic run (a campaign point rerun alone gave e 0.856
+    where its sweep had 0.862).  So a sweep run at --batch 1 is the run alone, bit for bit."""
+    from jaxcompact.batch import Batch
+    from jaxcompact.simulation import Compaction
+
+    single, _ = runs
+    scenes = campaign_scenes()
+    widths = {s.seed: Compaction(s).neighbors.idx.shape[1] for s in scenes}
+    # The widest list first, so that lists kept from it would be wider than the others' own.
+    order = sorted(scenes, key=lambda s: -widths[s.seed])
+    assert widths[order[0].seed] > widths[order[-1].seed]
+    results = []
+    Batch(order, 1, results.append).run()
+    for result in results:
+        alone = single[result.scene.seed]
+        assert np.array_equal(result.final["positions"], alone.final["positions"])
+        assert result.scalars["void_ratio"] == alone.scalars["void_ratio"]
+        assert result.scalars["steps"] == alone.scalars["steps"]
+
+
 def test_list_overflow_in_a_batch_is_recovered(runs):
     """A batch whose lists start with no headroom overflows as the box shrinks; it grows
     them and redoes the steps, so no contact is dropped: the runs match the single ones."""
