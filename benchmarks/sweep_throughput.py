@@ -7,7 +7,8 @@ the gain of refilling finished slots, and (optionally) the Dask executor.
 
 Every run is a real compaction of the grid centre with its own seed and sigma_c (so the
 members differ), stop_ratio = 0 and a fixed step count, so runs per hour are comparable
-across B.  Compilation is timed separately (one small warm-up batch per B).  The refill
+across B.  Compilation is timed separately (a warm-up batch per B: the measured scenes for
+10 steps, or with ``--after-dense`` the whole sequence once).  The refill
 comparison gives the runs step counts spread over a decade and times them (a) in one
 refilled batch and (b) as plain batches of B that each wait for their slowest member.
 ``--set`` overrides scene keys of every run (TOML literals, as ``jaxcompact sweep --set``),
@@ -40,17 +41,43 @@ def scenes(count: int, n: int, steps, dtype: str, offset: int = 0) -> list[Scene
         for i in range(count)]
 
 
-def run(batch_scenes: list[Scene], width: int) -> tuple[float, int]:
+def dense_scene(n: int, steps: int, dtype: str) -> Scene:
+    """A dense grid point (sigma_c = 400, p = 1, sigma_e = 2236 MPa; e about 0.72 at N = 500
+    after 20 000 steps, its list grown from 12 to 20 slots), run before the measured runs
+    by ``--after-dense``: in a campaign the runs that follow a dense one share its process."""
+    return Scene.from_dict({
+        "n_particles": n, "sigma_c_mpa": 400.0, "pressure_mpa": 1.0, "sigma_e_mpa": 2236.0,
+        "seed": 999, "stop_ratio": 0.0, "max_steps": steps, "dtype": dtype,
+        "series_every": 1000, **EXTRA})
+
+
+def run(batch_scenes: list[Scene], width: int, first: Scene | None = None) -> tuple[float, int]:
+    """Wall time and steps of ``batch_scenes`` in one Batch of ``width``.  ``first``, if
+    given, runs before them in the same batch and is not counted: the time is taken from
+    its result on."""
     from jaxcompact.batch import Batch
 
-    results = []
+    results, stamps = [], []
+
+    def done(result):
+        results.append(result)
+        stamps.append(time.perf_counter())
+
     started = time.perf_counter()
-    Batch(batch_scenes, width, results.append).run()
-    elapsed = time.perf_counter() - started
-    return elapsed, sum(r.scalars["steps"] for r in results)
+    Batch(([first] if first else []) + batch_scenes, width, done).run()
+    ended = time.perf_counter()
+    if first is not None:
+        lead = next(k for k, r in enumerate(results) if r.scene.seed == first.seed)
+        started = stamps[lead]
+        results = results[:lead] + results[lead + 1:]
+    return ended - started, sum(r.scalars["steps"] for r in results)
 
 
 def width_table(args) -> None:
+    first = None
+    if args.after_dense:
+        first = dense_scene(args.n, args.after_dense, args.dtype)
+        print(f"after a dense run of {args.after_dense} steps in the same batch (not counted)")
     print(f"\nthroughput vs batch width: N = {args.n}, {args.dtype}, {args.steps} steps per "
           "run, runs = max(B, 4)")
     print("|   B | runs | compile s | wall s | M particle-steps/s | runs/h |")
@@ -58,9 +85,15 @@ def width_table(args) -> None:
     for width in args.batches:
         count = max(width, 4)
         t0 = time.perf_counter()
-        run(scenes(width, args.n, 10, args.dtype, offset=10_000), width)  # compile
+        if first is None:
+            # The measured scenes themselves for 10 steps: a run's list starts at its own
+            # width, so these are the shapes the measured runs start with.
+            run(scenes(count, args.n, 10, args.dtype), width)  # compile
+        else:
+            # The whole sequence: the shapes the dense run leaves behind are compiled too.
+            run(scenes(count, args.n, args.steps, args.dtype), width, first)
         compile_s = time.perf_counter() - t0
-        elapsed, steps = run(scenes(count, args.n, args.steps, args.dtype), width)
+        elapsed, steps = run(scenes(count, args.n, args.steps, args.dtype), width, first)
         print(f"| {width:3d} | {count:4d} | {compile_s:9.1f} | {elapsed:6.1f} | "
               f"{steps * args.n / elapsed / 1e6:18.3f} | {3600 * count / elapsed:6.0f} |",
               flush=True)
@@ -120,6 +153,9 @@ def main() -> None:
     parser.add_argument("--refill-runs", type=int, default=16)
     parser.add_argument("--refill-width", type=int, default=4)
     parser.add_argument("--skip-refill", action="store_true")
+    parser.add_argument("--after-dense", type=int, default=0, metavar="STEPS",
+                        help="run a dense scene for STEPS steps before the measured runs "
+                             "of each batch, uncounted (what the runs after a dense one pay)")
     parser.add_argument("--dask-workers", type=int, default=0)
     parser.add_argument("--dask-batch", type=int, default=1)
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
