@@ -7,8 +7,8 @@ the gain of refilling finished slots, and (optionally) the Dask executor.
 
 Every run is a real compaction of the grid centre with its own seed and sigma_c (so the
 members differ), stop_ratio = 0 and a fixed step count, so runs per hour are comparable
-across B.  Compilation is timed separately (a warm-up batch per B: the measured scenes for
-10 steps, or with ``--after-dense`` the whole sequence once).  The refill
+across B.  Compilation is excluded: each B first runs the whole measured sequence once
+(its time is the "compile s" column: compilation plus one more pass).  The refill
 comparison gives the runs step counts spread over a decade and times them (a) in one
 refilled batch and (b) as plain batches of B that each wait for their slowest member.
 ``--set`` overrides scene keys of every run (TOML literals, as ``jaxcompact sweep --set``),
@@ -85,13 +85,9 @@ def width_table(args) -> None:
     for width in args.batches:
         count = max(width, 4)
         t0 = time.perf_counter()
-        if first is None:
-            # The measured scenes themselves for 10 steps: a run's list starts at its own
-            # width, so these are the shapes the measured runs start with.
-            run(scenes(count, args.n, 10, args.dtype), width)  # compile
-        else:
-            # The whole sequence: the shapes the dense run leaves behind are compiled too.
-            run(scenes(count, args.n, args.steps, args.dtype), width, first)
+        # The whole measured sequence once: a run's list starts at its own width and grows
+        # as it compacts, so these are exactly the shapes the measured runs compile.
+        run(scenes(count, args.n, args.steps, args.dtype), width, first)
         compile_s = time.perf_counter() - t0
         elapsed, steps = run(scenes(count, args.n, args.steps, args.dtype), width, first)
         print(f"| {width:3d} | {count:4d} | {compile_s:9.1f} | {elapsed:6.1f} | "
