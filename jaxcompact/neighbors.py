@@ -9,6 +9,7 @@ are still found (the free-space distance removes the false candidates).
 
 from __future__ import annotations
 
+import functools
 import importlib
 import importlib.util
 import sys
@@ -56,12 +57,20 @@ def jax_md(*names: str):
 
 
 def make_neighbor_fns(box_lengths, skin: float, capacity_multiplier: float = 1.25):
-    """jax-md (allocate, update) pair for spheres of diameter 1 with the given skin."""
+    """jax-md (allocate, update) pair for spheres of diameter 1 with the given skin; one pair
+    per (box, skin, multiplier) in a process, so that the lists of every run of one shape
+    have the same static structure and share compiled functions."""
+    box = tuple(float(x) for x in np.asarray(box_lengths, dtype=np.float64))
+    return _neighbor_fns(box, float(skin), float(capacity_multiplier))
+
+
+@functools.lru_cache(maxsize=32)
+def _neighbor_fns(box_lengths: tuple, skin: float, capacity_multiplier: float):
     partition, space = jax_md("partition", "space")
 
     displacement, _ = space.free()
     box = jnp.asarray(np.asarray(box_lengths, dtype=np.float64) * (1.0 + 2.0 * BOX_MARGIN))
-    return partition.neighbor_list(
+    fns = partition.neighbor_list(
         displacement,
         box,
         r_cutoff=1.0 + skin,
@@ -69,6 +78,21 @@ def make_neighbor_fns(box_lengths, skin: float, capacity_multiplier: float = 1.2
         capacity_multiplier=capacity_multiplier,
         format=partition.NeighborListFormat.Dense,
     )
+    first: list = []
+
+    def allocate(positions, extra_capacity: int = 0, **kwargs):
+        # Every allocation builds a new cell-list closure, equivalent to the others of these
+        # functions (same box, cell size and multiplier; the capacity is a field of its
+        # own).  It is static pytree data, so left alone each allocation would recompile
+        # every jitted function that takes the list, although the shapes are the same.
+        nbrs = fns.allocate(positions, extra_capacity=extra_capacity, **kwargs)
+        if nbrs.cell_list_fn is None:
+            return nbrs
+        if not first:
+            first.append(nbrs.cell_list_fn)
+        return nbrs.set(cell_list_fn=first[0])
+
+    return partition.NeighborListFns(allocate, fns.update)
 
 
 def on_new_list(state, old_idx, fresh, wall_slots):

@@ -137,3 +137,20 @@ def test_jax_md_is_imported_without_its_package_init():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True)
     assert out.stdout.strip() == "ok"
+
+
+def test_lists_allocated_apart_share_their_static_structure():
+    """Two allocations at different positions with equal capacities are the same pytree
+    structure (so jitted functions taking them compile once), and the functions are shared
+    by every run of one box and skin."""
+    from jaxcompact.neighbors import make_neighbor_fns
+
+    sim = squeezed_gas(0.2)
+    fns = make_neighbor_fns(sim.box0, 0.2)
+    assert make_neighbor_fns(np.array(sim.box0), 0.2) is fns
+    x = sim.state.positions
+    a = fns.allocate(x)
+    b = fns.allocate(x + 1e-3)
+    assert (a.max_occupancy, a.cell_list_capacity) == (b.max_occupancy, b.cell_list_capacity)
+    assert jax.tree_util.tree_structure(a) == jax.tree_util.tree_structure(b)
+    assert np.array_equal(np.asarray(b.update(x).idx), np.asarray(a.idx))
