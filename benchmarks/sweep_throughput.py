@@ -8,7 +8,7 @@ the gain of refilling finished slots, and (optionally) the Dask executor.
 Every run is a real compaction of the grid centre with its own seed and sigma_c (so the
 members differ), stop_ratio = 0 and a fixed step count, so runs per hour are comparable
 across B.  Compilation is excluded: each B first runs the whole measured sequence once
-(its time is the "compile s" column: compilation plus one more pass).  The refill
+(its time is the "warm-up s" column: compilation plus one more pass).  The refill
 comparison gives the runs step counts spread over a decade and times them (a) in one
 refilled batch and (b) as plain batches of B that each wait for their slowest member.
 ``--set`` overrides scene keys of every run (TOML literals, as ``jaxcompact sweep --set``),
@@ -80,7 +80,7 @@ def width_table(args) -> None:
         print(f"after a dense run of {args.after_dense} steps in the same batch (not counted)")
     print(f"\nthroughput vs batch width: N = {args.n}, {args.dtype}, {args.steps} steps per "
           "run, runs = max(B, 4)")
-    print("|   B | runs | compile s | wall s | M particle-steps/s | runs/h |")
+    print("|   B | runs | warm-up s | wall s | M particle-steps/s | runs/h |")
     print("|----:|-----:|----------:|-------:|-------------------:|-------:|")
     for width in args.batches:
         count = max(width, 4)

@@ -194,7 +194,7 @@ class Batch:
             self.capacity = compaction.neighbors.idx.shape[1]
         # The walls first: a wider near-wall list reallocates every member onto a new
         # template, and the member's own list must come from that one (a list of the old
-        # template carries other cell-list functions and cannot be stacked with them).
+        # template may have another width and cannot be stacked with them).
         self._place_walls(compaction)
         fresh = _update_list(self.template, positions)
         if fresh.did_buffer_overflow:

@@ -78,13 +78,20 @@ def _neighbor_fns(box_lengths: tuple, skin: float, capacity_multiplier: float):
         capacity_multiplier=capacity_multiplier,
         format=partition.NeighborListFormat.Dense,
     )
+    return sharing_cell_lists(fns)
+
+
+def sharing_cell_lists(fns):
+    """jax-md list functions whose allocations all carry the first one's cell-list closure.
+
+    Every jax-md allocation builds a new cell-list closure, equivalent to the others of
+    the same functions (same box, cell size and multiplier; the capacity is a field of its
+    own).  It is static pytree data, so left alone each allocation would recompile every
+    jitted function that takes the list, although the shapes are the same."""
+    partition = jax_md("partition")
     first: list = []
 
     def allocate(positions, extra_capacity: int = 0, **kwargs):
-        # Every allocation builds a new cell-list closure, equivalent to the others of these
-        # functions (same box, cell size and multiplier; the capacity is a field of its
-        # own).  It is static pytree data, so left alone each allocation would recompile
-        # every jitted function that takes the list, although the shapes are the same.
         nbrs = fns.allocate(positions, extra_capacity=extra_capacity, **kwargs)
         if nbrs.cell_list_fn is None:
             return nbrs

@@ -227,7 +227,7 @@ def _relaxer(box: tuple, min_gap: float, wall_lo: tuple, wall_hi: tuple):
     import jax
     import jax.numpy as jnp
 
-    from .neighbors import jax_md
+    from .neighbors import jax_md, sharing_cell_lists
 
     energy, minimize, partition, space = jax_md("energy", "minimize", "partition", "space")
 
@@ -245,13 +245,13 @@ def _relaxer(box: tuple, min_gap: float, wall_lo: tuple, wall_hi: tuple):
     clip_hi = jnp.asarray(box_np * (1.0 - 1e-6), dtype=f32)
 
     displacement, shift = space.free()
-    neighbour_fn = partition.neighbor_list(
+    neighbour_fn = sharing_cell_lists(partition.neighbor_list(
         displacement,
         box_np,
         r_cutoff=sigma,
         dr_threshold=_NEIGHBOUR_SKIN,
         format=partition.Dense,
-    )
+    ))
 
     def pair_energy(pos, neighbor):
         # Written out rather than via smap so the sum stays in float32
@@ -325,18 +325,12 @@ def _relaxer(box: tuple, min_gap: float, wall_lo: tuple, wall_hi: tuple):
         )
         return state, nbrs
 
-    first_cell_list_fn = []
-
     def bucket(capacity):
         return -(-capacity // _CAPACITY_BUCKET) * _CAPACITY_BUCKET
 
     def allocate(pos, extra_capacity=0):
+        # (Its cell-list closure is shared by every allocation: sharing_cell_lists.)
         nbrs = neighbour_fn.allocate(for_list(pos), extra_capacity=extra_capacity)
-        # Every allocation builds a new, equivalent cell-list closure, which is
-        # static pytree data: left alone it would make jit recompile `chunk`
-        # on every call even when all shapes match.
-        if not first_cell_list_fn:
-            first_cell_list_fn.append(nbrs.cell_list_fn)
         # The capacities are static too and differ from seed to seed; rounded up to a
         # few buckets (a function of this configuration alone, so the packing stays a
         # deterministic function of the seed) they recompile `chunk` only rarely.
@@ -344,7 +338,7 @@ def _relaxer(box: tuple, min_gap: float, wall_lo: tuple, wall_hi: tuple):
         width = max(min(bucket(nbrs.max_occupancy), n - 1), nbrs.idx.shape[1])
         # Padding slots hold the index N, as jax-md's own empty slots do.
         idx = jnp.pad(nbrs.idx, ((0, 0), (0, width - nbrs.idx.shape[1])), constant_values=n)
-        changes = {"cell_list_fn": first_cell_list_fn[0], "max_occupancy": width, "idx": idx}
+        changes = {"max_occupancy": width, "idx": idx}
         if nbrs.cell_list_capacity is not None:
             changes["cell_list_capacity"] = bucket(nbrs.cell_list_capacity)
         return nbrs.set(**changes)
