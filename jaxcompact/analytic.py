@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy.optimize import brentq
 
 
 def _omega(alpha_n: float) -> float:
@@ -60,8 +61,6 @@ def wall_impact(v0: float, fc: float, alpha_n: float) -> dict:
         if wall_gap(t_max, v0, fc, alpha_n) < 0:
             return {"stuck": True, "exit_time": math.inf, "exit_speed": 0.0,
                     "max_overlap": -float(wall_gap(t_min, v0, fc, alpha_n))}
-        from scipy.optimize import brentq
-
         t_exit = brentq(lambda t: float(wall_gap(t, v0, fc, alpha_n)), t_min, t_max,
                         xtol=1e-14, rtol=1e-14)
     return {"stuck": False, "exit_time": t_exit,
@@ -86,8 +85,6 @@ def critical_velocity_prefactor(alpha_n: float) -> float:
     """
     if alpha_n == 0:
         return 0.0
-    from scipy.optimize import brentq
-
     def excess(v0: float) -> float:
         _, t_max = _extremum_times(v0, 1.0, alpha_n)
         return float(wall_gap(t_max, v0, 1.0, alpha_n))

@@ -22,37 +22,30 @@ import time
 from collections.abc import Callable, Iterable
 from typing import Any
 
+import h5py
+import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from . import measure
+# The module, not its names: simulation's Compaction.run is a batch of one, so the two
+# modules import each other, and names are looked up only when a batch runs.
+from . import measure, packing, simulation
+from .contact import Physics
+from .forces import pair_geometry
+from .integrate import converged, make_batched_advance
+from .neighbors import make_neighbor_fns, on_new_list
 from .scene import Scene
-from .simulation import (
-    GROWTH,
-    MAX_SKIN,
-    WALL_LIST_LIMIT,
-    Compaction,
-    Result,
-    _jax,
-    _update_list,
-    stationary,
-)
+from .walls import near_wall_slots
 
 
 def shape_key(scene: Scene, box=None) -> tuple:
     """Scenes with equal keys can run in one batch (one compilation).  ``box``: the initial
     box in d when it is already known (a prepared configuration)."""
-    from . import packing
-    from .contact import Physics
-
     if box is not None:
         box = tuple(np.round(np.asarray(box, np.float64), 9))
     elif scene.initial_state:
-        import h5py
-
-        from .simulation import state_group
-
         with h5py.File(scene.initial_state, "r") as fh:
-            _, box_m = state_group(fh, scene.initial_state)
+            _, box_m = simulation.state_group(fh, scene.initial_state)
             box = tuple(np.round(box_m / scene.diameter_m, 9))
     else:
         box = tuple(np.round(packing.box_for(scene.n_particles, scene.initial_void_ratio), 9))
@@ -61,12 +54,12 @@ def shape_key(scene: Scene, box=None) -> tuple:
 
 
 def _scene(item) -> Scene:
-    return item.scene if isinstance(item, Compaction) else item
+    return item.scene if isinstance(item, simulation.Compaction) else item
 
 
 def _shape(item) -> tuple:
     """shape_key of a scene, or of a prepared Compaction (whose box is its own)."""
-    if not isinstance(item, Compaction):
+    if not isinstance(item, simulation.Compaction):
         return shape_key(item)
     return shape_key(item.scene, item.box0)
 
@@ -74,7 +67,7 @@ def _shape(item) -> tuple:
 class Member:
     """One run occupying a slot: its scene, the per-run pieces and its samples."""
 
-    def __init__(self, scene: Scene, compaction: Compaction, started: float):
+    def __init__(self, scene: Scene, compaction: simulation.Compaction, started: float):
         self.scene = scene
         self.compaction = compaction
         self.samples: list[dict[str, Any]] = []
@@ -86,19 +79,17 @@ class Member:
 
 
 def _stack(trees):
-    jax = _jax()
-    import jax.numpy as jnp
-
+    jax = simulation._jax()
     return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
 
 
 def _row(tree, i: int):
-    jax = _jax()
+    jax = simulation._jax()
     return jax.tree_util.tree_map(lambda x: x[i], tree)
 
 
 def _set_row(tree, i: int, row):
-    jax = _jax()
+    jax = simulation._jax()
     return jax.tree_util.tree_map(lambda full, x: full.at[i].set(x), tree, row)
 
 
@@ -111,17 +102,11 @@ class Batch:
     ``on_chunk(batch)`` is called after every chunk (progress).
     """
 
-    def __init__(self, scenes: Iterable[Scene | Compaction], width: int,
-                 on_result: Callable[[Result], None],
+    def __init__(self, scenes: Iterable[Scene | simulation.Compaction], width: int,
+                 on_result: Callable[[simulation.Result], None],
                  on_chunk: Callable[[Batch], None] | None = None,
                  capacity_multiplier: float = 1.25):
-        jax = _jax()
-        import jax.numpy as jnp
-
-        from .contact import Physics
-        from .integrate import make_batched_advance
-        from .neighbors import make_neighbor_fns
-
+        jax = simulation._jax()
         self.jax, self.jnp = jax, jnp
         self.pending = list(scenes)
         if not self.pending:
@@ -143,7 +128,8 @@ class Batch:
         self.series_every = first.series_every
         self.physics = Physics.for_scene(first)
         self.skin = self.base_skin = first.skin
-        if isinstance(self.pending[0], Compaction):  # it may have widened its skin already
+        # A prepared Compaction may have widened its skin already.
+        if isinstance(self.pending[0], simulation.Compaction):
             self.skin = self.pending[0].skin
         self.skin_increases = 0
         self.box0 = None
@@ -163,11 +149,8 @@ class Batch:
         self._converged = _batched_converged()
 
     # --- building members -------------------------------------------------------------
-    def _new_member(self, item: Scene | Compaction) -> Member:
-        from .neighbors import on_new_list
-        from .simulation import initial_configuration
-
-        if isinstance(item, Compaction):
+    def _new_member(self, item: Scene | simulation.Compaction) -> Member:
+        if isinstance(item, simulation.Compaction):
             compaction = item
             if self.neighbor_fns is None:
                 # Its own list (at the batch's skin, taken from it) is the template: no
@@ -177,12 +160,12 @@ class Batch:
                 self.template = compaction.neighbors
                 self.capacity = compaction.neighbors.idx.shape[1]
         else:
-            config = initial_configuration(item)
+            config = simulation.initial_configuration(item)
             if self.neighbor_fns is None:
                 self.box0 = np.asarray(config["box"], np.float64)
                 self.neighbor_fns = self._make_fns(self.box0, self.skin,
                                                    self.capacity_multiplier)
-            compaction = Compaction(item, configuration=config,
+            compaction = simulation.Compaction(item, configuration=config,
                                     capacity_multiplier=self.capacity_multiplier,
                                     neighbor_fns=self.neighbor_fns,
                                     neighbor_template=self.template)
@@ -196,11 +179,11 @@ class Batch:
         # template, and the member's own list must come from that one (a list of the old
         # template may have another width and cannot be stacked with them).
         self._place_walls(compaction)
-        fresh = _update_list(self.template, positions)
+        fresh = simulation._update_list(self.template, positions)
         if fresh.did_buffer_overflow:
             self._reallocate(extra=[positions])
             self._place_walls(compaction)  # at the near-wall width the reallocation chose
-            fresh = _update_list(self.template, positions)
+            fresh = simulation._update_list(self.template, positions)
         compaction.state = on_new_list(compaction.state, compaction.neighbors.idx, fresh,
                                        compaction.state.wall_slots)
         compaction.neighbors = fresh
@@ -218,28 +201,24 @@ class Batch:
             if short > 0:
                 extra += short
                 continue
-            if not any(bool(_update_list(template, x).did_buffer_overflow)
+            if not any(bool(simulation._update_list(template, x).did_buffer_overflow)
                        for x in positions):
                 self.capacity = template.idx.shape[1]
                 return template
-            extra += max(4, math.ceil((GROWTH - 1.0) * template.idx.shape[1]))
+            extra += max(4, math.ceil((simulation.GROWTH - 1.0) * template.idx.shape[1]))
 
     def _wall_need(self, compaction) -> int:
-        from .walls import near_wall_slots
-
         state = compaction.state
         _, count = near_wall_slots(state.positions, state.walls, self.skin, 1)
-        return math.ceil(GROWTH * int(count)) + 16
+        return math.ceil(simulation.GROWTH * int(count)) + 16
 
     def _place_walls(self, compaction) -> None:
         """Give a member the batch's near-wall list (same width for everyone)."""
-        from .walls import near_wall_slots
-
         need = self._wall_need(compaction)
         if self.wall_capacity == 0:
-            self.wall_capacity = None if need > WALL_LIST_LIMIT * self.n else need
+            self.wall_capacity = None if need > simulation.WALL_LIST_LIMIT * self.n else need
         elif self.wall_capacity is not None and need > self.wall_capacity:
-            self.wall_capacity = max(need, math.ceil(GROWTH * self.wall_capacity))
+            self.wall_capacity = max(need, math.ceil(simulation.GROWTH * self.wall_capacity))
             if self.states is not None:
                 self._reallocate(grow=False)
         state = compaction.state
@@ -269,8 +248,6 @@ class Batch:
         if len(self.devices) == 1:
             return
         jax = self.jax
-        from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
         sharding = NamedSharding(Mesh(np.array(self.devices), ("batch",)),
                                  PartitionSpec("batch"))
         self.states, self.neighbors, self.params = jax.device_put(
@@ -280,9 +257,6 @@ class Batch:
     def _reallocate(self, extra: list | None = None, grow: bool = True) -> None:
         """Every member on a fresh list of a new, larger template at its current positions
         (springs follow their partners); ``extra`` configurations must fit too."""
-        from .neighbors import on_new_list
-        from .walls import near_wall_slots
-
         live = [i for i, m in enumerate(self.members) if m is not None] or [0]
         rows = []
         for i in range(self.width):
@@ -290,15 +264,16 @@ class Batch:
             j = i if self.members[i] is not None else live[0]
             rows.append((_row(self.states, j), _row(self.neighbors, j)))
         positions = [state.positions for state, _ in rows] + list(extra or [])
-        at_least = math.ceil(GROWTH * self.capacity) if grow and self.capacity else 0
+        at_least = math.ceil(simulation.GROWTH * self.capacity) if grow and self.capacity else 0
         self.template = self._make_template(positions, at_least)
         if self.wall_capacity is not None:
             needs = [self._wall_need(_Holder(state)) for state, _ in rows]
             if max(needs) > self.wall_capacity:
-                self.wall_capacity = max(max(needs), math.ceil(GROWTH * self.wall_capacity))
+                self.wall_capacity = max(max(needs),
+                                         math.ceil(simulation.GROWTH * self.wall_capacity))
         states, lists = [], []
         for state, old in rows:
-            fresh = _update_list(self.template, state.positions)
+            fresh = simulation._update_list(self.template, state.positions)
             slots = None
             if self.wall_capacity is not None:
                 slots, _ = near_wall_slots(state.positions, state.walls, self.skin,
@@ -315,7 +290,7 @@ class Batch:
     def _widen_skin(self, too_fast: np.ndarray) -> None:
         """Double the batch's skin (like a single run); members that outrun even the widest
         skin fail and the others go on."""
-        if self.skin >= MAX_SKIN:
+        if self.skin >= simulation.MAX_SKIN:
             for i in np.flatnonzero(too_fast):
                 member = self.members[i]
                 if member is not None:
@@ -328,7 +303,7 @@ class Batch:
         for i in np.flatnonzero(too_fast):
             if self.members[i] is not None:
                 self.members[i].needs_wide = True
-        self.skin = min(2.0 * self.skin, MAX_SKIN)
+        self.skin = min(2.0 * self.skin, simulation.MAX_SKIN)
         self.skin_increases += 1
         self.neighbor_fns = self._make_fns(self.box0, self.skin, self.capacity_multiplier)
         self.advance = self._make_advance(self.physics, self.skin, self.width)
@@ -391,7 +366,7 @@ class Batch:
         last = member.samples[-1]
         if converged[i]:
             self._finish(i, "energy")
-        elif scene.stop_rule == "stationary" and scene.stop_ratio > 0 and stationary(
+        elif scene.stop_rule == "stationary" and scene.stop_ratio > 0 and simulation.stationary(
                 member.samples, scene.stationary_window, scene.stationary_tol):
             self._finish(i, "stationary")
         elif last["step"] >= scene.max_steps:
@@ -510,9 +485,7 @@ class _Holder:
 
 @functools.cache
 def _batched_converged():
-    jax = _jax()
-    from .integrate import converged
-
+    jax = simulation._jax()
     return jax.jit(jax.vmap(converged))
 
 
@@ -523,11 +496,7 @@ def _make_probe(physics):
     """Compiled per-member step, energies, walls and pair-contact count (for samples)."""
     if physics in _PROBES:
         return _PROBES[physics]
-    jax = _jax()
-    import jax.numpy as jnp
-
-    from .forces import pair_geometry
-
+    jax = simulation._jax()
     def probe(state, idx):
         gap, _, _, _ = pair_geometry(state.positions, idx)
         rows = jnp.arange(idx.shape[0])

@@ -53,7 +53,7 @@ def export_vtk(path: str | Path, out_dir: str | Path, run_id: str | None = None)
 
 
 def _meshio():
-    try:
+    try:  # meshio is the optional "vtk" extra: imported only by an export
         import meshio
     except ImportError:
         raise InputError("export", "needs the optional package meshio: pip install -e "

@@ -11,7 +11,20 @@ import itertools
 import math
 from pathlib import Path
 
+# The object-oriented interface, not pyplot: figures go to files, so no backend and no
+# global figure registry are involved (and a notebook's backend is left alone).
+import matplotlib
 import numpy as np
+from matplotlib.cm import ScalarMappable
+from matplotlib.collections import LineCollection, PatchCollection, PathCollection
+from matplotlib.colors import LogNorm
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Circle, Rectangle
+from matplotlib.ticker import FuncFormatter, NullFormatter
+
+from jaxcompact.measure import force_pdf
+from jaxcompact.scaling import master_curve_e_r
 
 LABELS = {
     "void_ratio": "void ratio $e$", "packing_fraction": r"packing fraction $\phi$",
@@ -73,8 +86,8 @@ def _middle(values):
     return levels[(len(levels) - 1) // 2] if len(levels) else math.nan
 
 
-def _palette(plt, levels, name="viridis") -> dict:
-    cmap = plt.get_cmap(name)
+def _palette(levels, name="viridis") -> dict:
+    cmap = matplotlib.colormaps[name]
     return {v: cmap(0.88 * k / max(len(levels) - 1, 1)) for k, v in enumerate(levels)}
 
 
@@ -87,8 +100,6 @@ def _style_axes(ax, xlabel, ylabel, logx=False, logy=False):
 def _tidy_log_axes(fig):
     """Log axes spanning under two decades label 2 and 5 between the decades, and then the
     decades in the same plain style (0.1, 0.2, 0.5, 1), not 10^-1 beside 0.2."""
-    from matplotlib.ticker import FuncFormatter, NullFormatter
-
     for ax in fig.axes:
         for axis, lim in ((ax.xaxis, ax.get_xlim()), (ax.yaxis, ax.get_ylim())):
             if axis.get_scale() == "log" and min(lim) > 0:
@@ -105,8 +116,6 @@ def _pad_edges(fig, inner=0.04):
     of the span, in the axis's own scale) to that edge, so no point is half hidden by the
     frame.  Points outside the limits were cut on purpose and stay cut; curves without
     markers may run to the edge."""
-    from matplotlib.collections import PathCollection
-
     for ax in fig.axes:
         points = [c.get_offsets() for c in ax.collections if isinstance(c, PathCollection)]
         points += [np.column_stack(line.get_data()) for line in ax.get_lines()
@@ -138,8 +147,6 @@ def _pad_edges(fig, inner=0.04):
 
 def _handles(entries, flagged=None):
     """Legend handles: entries (label, Line2D keywords), then `flagged`."""
-    from matplotlib.lines import Line2D
-
     return [Line2D([], [], label=label, **kw)
             for label, kw in entries + ([flagged] if flagged else [])]
 
@@ -153,8 +160,8 @@ def _legend(fig, entries, title, flagged=None):
 class _Ctx:
     """The run table (with derived columns), the runs, and shared drawing helpers."""
 
-    def __init__(self, runs, analysis, plt):
-        self.runs, self.an, self.plt, self.notes = runs, analysis, plt, []
+    def __init__(self, runs, analysis):
+        self.runs, self.an, self.notes = runs, analysis, []
         table = getattr(analysis, "table", None)
         if not table or not len(table.get("run_id", ())):
             raise _Skip("the analysis has no run table")
@@ -184,9 +191,8 @@ class _Ctx:
         return kind if np.any(rows & ~self.t["used"]) else None
 
     def figure(self, rows=1, cols=1, w=4.6, h=3.6, extra=1.6):
-        fig, axes = self.plt.subplots(rows, cols, figsize=(w * cols + extra, h * rows),
-                                      layout="constrained", squeeze=False)
-        return fig, axes.ravel()
+        fig = Figure(figsize=(w * cols + extra, h * rows), layout="constrained")
+        return fig, fig.subplots(rows, cols, squeeze=False).ravel()
 
     def curve(self, ax, i, x, y, **kw):
         line, = ax.plot(x, y, lw=1.3, alpha=1.0 if self.t["used"][i] else 0.5, **kw)
@@ -201,12 +207,10 @@ class _Ctx:
         return _spread(idx[np.argsort(self.t["eta_star"][idx], kind="stable")], k)
 
     def eta_star_colours(self, fig, axes, idx):
-        from matplotlib.colors import LogNorm
-
         es = self.t["eta_star"][idx]
         norm = LogNorm(es.min(), es.max() if es.max() > es.min() else es.min() * 10)
-        cmap = self.plt.get_cmap("viridis")
-        fig.colorbar(self.plt.cm.ScalarMappable(norm=norm, cmap=cmap), ax=list(axes),
+        cmap = matplotlib.colormaps["viridis"]
+        fig.colorbar(ScalarMappable(norm=norm, cmap=cmap), ax=list(axes),
                      label=LABELS["eta_star"], shrink=0.9)
         return lambda i: cmap(norm(self.t["eta_star"][i]))
 
@@ -234,7 +238,7 @@ def _scatter_figure(ctx, panels, select, colour, marker, title, overlay):
     sel, subtitle = select(ctx)
     if not np.any(sel):
         raise _Skip(subtitle)
-    colours = _palette(ctx.plt, _levels(t[colour][sel]))
+    colours = _palette(_levels(t[colour][sel]))
     markers = ({v: MARKERS[k % len(MARKERS)] for k, v in enumerate(_levels(t[marker][sel]))}
                if marker else {None: "o"})
     fig, axes = ctx.figure((len(panels) + 1) // 2, 2 if len(panels) > 1 else 1)
@@ -288,8 +292,6 @@ def _master(ctx, axes, stem):
     v, ax = {**m.values, **m.curve()}, axes[0]
     (lo, hi), (ylo, yhi) = ax.get_xlim(), ax.get_ylim()
     grid = np.geomspace(lo, hi, 200)
-    from jaxcompact.scaling import master_curve_e_r
-
     gamma = v.get("gamma", 0.5)
     if stem.endswith("_vs_eta_star"):
         t = ctx.t
@@ -308,7 +310,7 @@ def _master(ctx, axes, stem):
         if len(axes) > 1 and (law := getattr(ctx.an, "e_max_fit", None)) is not None:
             # phi_r of the same curve depends on p through e_max(p): one line per pressure.
             e_min = law.e_min
-            colours = _palette(ctx.plt, _levels(ctx.t["pressure"][ctx.main]))
+            colours = _palette(_levels(ctx.t["pressure"][ctx.main]))
             for p, c in colours.items():
                 e_max = float(law.e_max(p))
                 phi = 1 / (1 + e_min + e_r * (e_max - e_min))
@@ -364,7 +366,7 @@ def fig_series_e_Z(ctx):
     if not np.any(sel):
         raise _Skip("no main-family run has a time series")
     sel &= np.isclose(t["sigma_e"], se := _middle(t["sigma_e"][sel]))
-    colours = _palette(ctx.plt, _spread(_levels(t["sigma_c"][sel]), 4), "plasma")
+    colours = _palette(_spread(_levels(t["sigma_c"][sel]), 4), "plasma")
     lines = {v: (STYLES[k], _param("pressure", v))
              for k, v in enumerate(_spread(_levels(t["pressure"][sel]), 3))}
     rows = sel & np.isin(t["sigma_c"], list(colours)) & np.isin(t["pressure"], list(lines))
@@ -385,7 +387,7 @@ def _family_series(ctx, family):
     lines = {tr: (STYLES[k % 4], f"{_param('sigma_c', tr[0])}, {_param('pressure', tr[1])}")
              for k, tr in enumerate(triples)}
     return _series_figure(ctx, rows, ("void_ratio",), key,
-                          _palette(ctx.plt, _levels(t[key][rows])), lambda i: trip[i], lines,
+                          _palette(_levels(t[key][rows])), lambda i: trip[i], lines,
                           r"($\sigma_c$, $p$)", f"{name} family with the matching main runs")
 
 
@@ -424,7 +426,7 @@ def fig_e_max_vs_p(ctx):
     # high-cohesion points approach its own horizontal line whatever sigma_c^2/sigma_e is.
     t = ctx.t
     cand = ctx.main & (t["eta"] >= 1.0)
-    colours = _palette(ctx.plt, _levels(t["pressure"][cand]))
+    colours = _palette(_levels(t["pressure"][cand]))
     for pv, col in colours.items():
         r = cand & (t["pressure"] == pv)
         ax2.scatter(t["p_crit"][r], t["void_ratio"][r], s=28, edgecolors=[col], zorder=3,
@@ -454,8 +456,6 @@ def fig_e_max_vs_p(ctx):
 
 
 def fig_force_pdf(ctx):
-    from jaxcompact.measure import force_pdf
-
     t = ctx.t
     ok = ctx.having("final", "contacts") & (np.isfinite(t["beta_plus"])
                                             | np.isfinite(t["beta_minus"]))
@@ -490,9 +490,6 @@ def fig_force_pdf(ctx):
 
 
 def fig_force_network(ctx):
-    from matplotlib.collections import LineCollection, PatchCollection
-    from matplotlib.patches import Circle, Rectangle
-
     if not len(idx := ctx.by_eta_star(ctx.having("final", "contacts", "positions"), 2)):
         raise _Skip("no run has stored positions and contacts")
     fig, axes = ctx.figure(1, len(idx), w=3.6, h=4.8, extra=0.4)
@@ -578,20 +575,14 @@ def make_figures(runs, analysis, out_dir, formats=("png", "pdf")) -> tuple[list[
     needed; e_max_points, e_max_fit, master may be None).  Returns (files written, notices):
     "<stem>: skipped, <why>" per skipped figure, and one per figure drawn without its fit.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     files: list[Path] = []
     try:
-        ctx = _Ctx(runs, analysis, plt)
+        ctx = _Ctx(runs, analysis)
     except _Skip as why:
         return files, [f"{stem}: skipped, {why}" for stem, _ in FIGURES]
     for stem, draw in FIGURES:
-        before = set(plt.get_fignums())
         try:
             with np.errstate(all="ignore"):
                 _pad_edges(fig := draw(ctx))
@@ -604,7 +595,4 @@ def make_figures(runs, analysis, out_dir, formats=("png", "pdf")) -> tuple[list[
         except (KeyError, ValueError, TypeError, IndexError, AttributeError,
                 ZeroDivisionError) as err:  # malformed data: skip this figure, keep going
             ctx.notes.append(f"{stem}: skipped, unusable data ({type(err).__name__}: {err})")
-        finally:
-            for num in set(plt.get_fignums()) - before:
-                plt.close(num)
     return files, ctx.notes

@@ -10,7 +10,12 @@ import functools
 import math
 from collections.abc import Sequence
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+from scipy.spatial import cKDTree
+
+from .neighbors import jax_md, sharing_cell_lists
 
 __all__ = [
     "MAX_PACKING_FRACTION",
@@ -210,8 +215,6 @@ def _as_count(value, name: str) -> int:
 def _satisfied(pos: np.ndarray, lo: float, hi: np.ndarray, min_dist: float) -> bool:
     if np.any(pos < lo) or np.any(pos > hi):
         return False
-    from scipy.spatial import cKDTree
-
     pairs = cKDTree(pos).query_pairs(min_dist, output_type="ndarray")
     if len(pairs) == 0:
         return True
@@ -224,11 +227,6 @@ def _satisfied(pos: np.ndarray, lo: float, hi: np.ndarray, min_dist: float) -> b
 def _relaxer(box: tuple, min_gap: float, wall_lo: tuple, wall_hi: tuple):
     """Builds the jitted pieces for one box; cached so that repeated calls whose
     neighbour-list capacities match reuse the compiled code."""
-    import jax
-    import jax.numpy as jnp
-
-    from .neighbors import jax_md, sharing_cell_lists
-
     energy, minimize, partition, space = jax_md("energy", "minimize", "partition", "space")
 
     # float32 throughout, whatever the caller's x64 setting: it is faster, and
@@ -348,8 +346,6 @@ def _relaxer(box: tuple, min_gap: float, wall_lo: tuple, wall_hi: tuple):
 
 
 def _relax(start, box, min_gap, wall_lo, wall_hi, lo, hi) -> np.ndarray:
-    import jax.numpy as jnp
-
     allocate, init, chunk = _relaxer(
         tuple(float(x) for x in box),
         min_gap,

@@ -56,14 +56,17 @@ import functools
 import math
 from typing import Any
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+import optax
+import optax.tree_utils as otu
+from jax.nn import sigmoid
 
 from .scene import RIGID_LIMIT, eta, eta_star, p_crit
 
 
 def _jax():
-    import jax
-
     jax.config.update("jax_enable_x64", True)
     return jax
 
@@ -83,10 +86,6 @@ def _minimise(loss, x0, iterations: int = 400, tol: float = 1e-9):
     (vanishing gradients in the curvature pairs) can wander off to nonsense (seen on a
     two-plateau e_max fit of a real campaign)."""
     jax = _jax()
-    import jax.numpy as jnp
-    import optax
-    import optax.tree_utils as otu
-
     opt = optax.lbfgs()
     value_and_grad = optax.value_and_grad_from_state(loss)
 
@@ -131,9 +130,6 @@ def _log_x(gamma, log_eta, log_ratio):
 
 def model_e(params, log_eta, log_ratio, log_p):
     """e of the joint model; log_ratio = ln(p/sigma_e) - centre, log_p = ln(p/p_Delta)."""
-    import jax.numpy as jnp
-    from jax.nn import sigmoid
-
     e_min, delta, c = params[0], jnp.exp(params[1]), params[2]
     log_a, log_b, alpha, v, gamma = params[3], params[4], params[5], params[6], params[7]
     lx = _log_x(gamma, log_eta, log_ratio)
@@ -143,8 +139,6 @@ def model_e(params, log_eta, log_ratio, log_p):
 
 def model_z(params, log_eta, log_ratio, log_p):
     """Z of the logistic step in ln x (log_p unused: the same call as model_e)."""
-    from jax.nn import sigmoid
-
     z_low, z_high, k, log_x0, gamma = params[0], params[1], params[2], params[3], params[4]
     lx = _log_x(gamma, log_eta, log_ratio)
     return z_low + (z_high - z_low) * sigmoid(k * (lx - log_x0))
@@ -158,8 +152,6 @@ def _fitter(model: str, iterations: int):
     """Jitted: fit every (start, weights) row; parameters where `fixed` is true stay at
     their start value.  One compilation per model and data size."""
     jax = _jax()
-    import jax.numpy as jnp
-
     f = _MODELS[model]
 
     def fit(x0, weights, fixed, scale, log_eta, log_ratio, log_p, y):

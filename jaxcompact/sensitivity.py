@@ -26,10 +26,24 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+from jax import lax
+from scipy.spatial import cKDTree
 
 from . import measure
+from .batch import Batch
+from .integrate import (
+    compute_forces,
+    kinetic_energy,
+    next_drift_exceeds,
+    rebuild,
+    rotational_energy,
+    step,
+)
 from .scene import InputError, Scene
+from .simulation import Compaction
 
 #: Parameters one can differentiate by, with the exponents of (sigma_c, p, sigma_e) in the
 #: reduced f_c and pressure and of sigma_e in the initial reduced velocities.
@@ -40,8 +54,6 @@ VALIDITY_STEPS = 1000
 
 
 def _jax():
-    import jax
-
     jax.config.update("jax_enable_x64", True)
     return jax
 
@@ -84,8 +96,6 @@ class Sensitivity:
 
 
 def void_ratio_of(state, n: int):
-    import jax.numpy as jnp
-
     lengths = state.walls[3:] - state.walls[:3]
     return jnp.prod(lengths) / (n * math.pi / 6.0) - 1.0
 
@@ -96,8 +106,6 @@ class Differentiable:
 
     def __init__(self, scene: Scene, steps: int, configuration=None,
                  capacity_multiplier: float = 2.0):
-        from .simulation import Compaction
-
         if steps < 1:
             raise InputError("--steps", f"must be >= 1, got {steps}")
         self.jax = _jax()
@@ -110,10 +118,6 @@ class Differentiable:
 
     def _initial(self, log_scales):
         """State and params with (sigma_c, p, sigma_e) multiplied by exp(log_scales)."""
-        import jax.numpy as jnp
-
-        from .integrate import compute_forces, kinetic_energy, rotational_energy
-
         c = self.compaction
         sc, sp, se = (jnp.exp(x) for x in log_scales)
         params = c.params._replace(fc=c.params.fc * sc / se,
@@ -128,11 +132,6 @@ class Differentiable:
         """(final state, overflow, too_fast, rebuilds) after ``steps`` steps; with
         ``trajectory`` also the void ratio after every step, shape (steps,)."""
         jax = self.jax
-        import jax.numpy as jnp
-        from jax import lax
-
-        from .integrate import next_drift_exceeds, rebuild, step
-
         c = self.compaction
         physics, skin = c.physics, c.skin
         state, params = self._initial(log_scales)
@@ -219,8 +218,6 @@ def sensitivity(scene: Scene, wrt: list[str], steps: int, mode: str = "forward",
 
 def _run(model: Differentiable, wrt, mode, observable):
     jax = model.jax
-    import jax.numpy as jnp
-
     n = model.scene.n_particles
     index = [PARAMETERS.index(p) for p in wrt]
     observe = observable or (lambda s: _observables(s, n))
@@ -270,8 +267,6 @@ def _run(model: Differentiable, wrt, mode, observable):
 
 def _coordination(positions: np.ndarray) -> float:
     """Z = 2 N_c / N over every overlapping pair (a k-d tree on the host, once)."""
-    from scipy.spatial import cKDTree
-
     pairs = cKDTree(positions).query_pairs(r=1.0, output_type="ndarray")
     return measure.mean_coordination(len(pairs), len(positions))
 
@@ -302,8 +297,6 @@ def ensemble_slope(scene: Scene, wrt: str, h: float = 0.1, seeds: int = 8,
     this estimator differentiates the expectation instead, at the resolution h (a slope
     over a factor exp(2h) in the parameter), with a standard error from the seeds.
     """
-    from .batch import Batch
-
     if wrt not in PARAMETERS:
         raise InputError("--wrt", f"must be one of {', '.join(PARAMETERS)}, got {wrt!r}")
     if not h > 0:

@@ -16,10 +16,21 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import h5py
+import jax
+import jax.numpy as jnp
 import numpy as np
 
-from . import measure
+# batch imports this module too (the host loop drives Compactions); it is used by name only
+# when a run starts.
+from . import batch, measure, packing
+from .contact import Physics
+from .forces import contact_normal_forces
+from .integrate import converged, make_advance, make_helpers
+from .neighbors import empty_history, make_neighbor_fns, on_new_list
 from .scene import Scene, SceneError
+from .state import Params, State
+from .walls import near_wall_slots, nearest_walls, pressure_forces
 
 #: Minimum growth factor of the neighbour capacity on reallocation.
 GROWTH = 1.25
@@ -45,8 +56,6 @@ class Result:
 
 
 def _jax():
-    import jax
-
     jax.config.update("jax_enable_x64", True)
     _use_compilation_cache(jax)
     return jax
@@ -126,8 +135,6 @@ def state_group(fh, path):
 
 def read_initial_state(scene: Scene) -> dict[str, np.ndarray]:
     """Positions etc. of ``scene.initial_state`` converted to reduced units (validated)."""
-    import h5py
-
     path = scene.initial_state
     try:
         with h5py.File(path, "r") as fh:
@@ -215,8 +222,6 @@ def _restart_state(scene: Scene, found: dict[str, np.ndarray], path) -> dict[str
 
 def initial_configuration(scene: Scene) -> dict[str, np.ndarray]:
     """Reduced positions, velocities, spins and box lengths for the scene."""
-    from . import packing
-
     if scene.initial_state:
         return read_initial_state(scene)
     box = packing.box_for(scene.n_particles, scene.initial_void_ratio)
@@ -239,8 +244,6 @@ def initial_configuration(scene: Scene) -> dict[str, np.ndarray]:
 def _restored(state, config, idx, physics, dtype):
     """``state`` with a restart's forces, wall velocities and springs (reduced units); a
     spring goes to the slot of its partner in the new list ``idx``."""
-    import jax.numpy as jnp
-
     n = state.positions.shape[0]
     state = state._replace(
         forces=jnp.asarray(config["forces"], dtype),
@@ -299,13 +302,6 @@ class Compaction:
         A batch passes its shared ``neighbor_fns`` and capacity, so that every member's
         list has the same structure and width."""
         jax = _jax()
-        import jax.numpy as jnp
-
-        from .contact import Physics
-        from .integrate import make_advance, make_helpers
-        from .neighbors import empty_history, make_neighbor_fns
-        from .state import Params, State
-
         self.jax, self.jnp = jax, jnp
         self.scene = scene
         self.dtype = jnp.float32 if scene.dtype == "float32" else jnp.float64
@@ -379,9 +375,6 @@ class Compaction:
     def _widen_skin(self) -> None:
         """Double the skin when a particle outruns skin/2 in one step (violent scenes such
         as sigma_c/sigma_e ~ 1); past MAX_SKIN the run fails rather than miss contacts."""
-        from .integrate import make_advance
-        from .neighbors import make_neighbor_fns, on_new_list
-
         if self.skin >= MAX_SKIN:
             raise TooFast(
                 f"at step {int(self.state.step)} a particle moves more than skin/2 = "
@@ -401,8 +394,6 @@ class Compaction:
         """Near-wall list, or None while a list would hold most particles anyway: its gather
         and scatter then cost more than testing everyone (measured: +25 % per step at
         N = 2000 with half the particles listed, -12 % at N = 17 657 with a quarter)."""
-        from .walls import near_wall_slots
-
         n = positions.shape[0]
         _, count = near_wall_slots(positions, walls, self.skin, 1)
         capacity = max(math.ceil(GROWTH * int(count)) + 16, at_least)
@@ -414,8 +405,6 @@ class Compaction:
     def reallocate(self) -> None:
         """Fresh, larger neighbour and near-wall lists at the current positions; springs
         follow their partners."""
-        from .neighbors import on_new_list
-
         old = self.neighbors
         state = self.state
         fresh = old.update(state.positions)
@@ -457,8 +446,6 @@ class Compaction:
         f_n is the contact law evaluated with the current (full-step) velocities; |f_t| is
         k_t times the stored spring, i.e. the tangential force of the last step.
         """
-        from .forces import contact_normal_forces
-
         gap, f_n, f_t = (np.asarray(a).T for a in contact_normal_forces(
             self.state, self.neighbors.idx, self.params, self.physics))
         idx = np.asarray(self.neighbors.idx)
@@ -468,15 +455,11 @@ class Compaction:
                 "f_t": f_t[touching], "gap": gap[touching]}
 
     def wall_contact_count(self) -> int:
-        from .walls import nearest_walls
-
         gaps, _ = nearest_walls(self.state.positions, self.state.walls)
         return int(np.sum(np.asarray(gaps) < 0))
 
     def converged(self) -> bool:
         """The energy stop test, evaluated exactly as inside the compiled loop."""
-        from .integrate import converged
-
         return bool(converged(self.state, self.params))
 
     def blown_up(self) -> bool:
@@ -488,16 +471,14 @@ class Compaction:
         """Integrate from the current state to the stop rules.  A single run is a batch of
         width 1: ``batch.Batch`` owns the host loop (stop rules, failures, skin, sampling)
         for single runs and campaigns alike, so the two cannot drift apart."""
-        from .batch import Batch  # batch builds on this module
-
         results: list[Result] = []
 
-        def shown(batch) -> None:
-            member = batch.members[0]
+        def shown(running) -> None:
+            member = running.members[0]
             if member is not None:
                 progress(member.samples[-1])
 
-        Batch([self], 1, results.append, shown if progress is not None else None,
+        batch.Batch([self], 1, results.append, shown if progress is not None else None,
               capacity_multiplier=self.capacity_multiplier).run()
         result = results[0]
         if progress is not None:
@@ -604,8 +585,6 @@ class Compaction:
         return out
 
     def _pressure_forces(self):
-        from .walls import pressure_forces
-
         if not self.physics.moving_walls:
             return np.zeros(6)
         return pressure_forces(self.state.walls, self.params.pressure)

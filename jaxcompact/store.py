@@ -19,12 +19,16 @@ A file is written whole into a temporary sibling and renamed over the target, so
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
 import os
+import shutil
+import time
 from pathlib import Path
 from typing import Any
 
+import h5py
 import numpy as np
 
 from .scene import InputError
@@ -70,8 +74,6 @@ def write_run(group, result, with_configuration: bool = True) -> None:
 
 def save_results(path: str | Path, results, with_configuration: bool = True) -> list[str]:
     """Write results (a list of :class:`~jaxcompact.simulation.Result`) atomically."""
-    import h5py
-
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     ids = []
@@ -94,8 +96,6 @@ def save_results(path: str | Path, results, with_configuration: bool = True) -> 
 def read_runs(path: str | Path) -> dict[str, dict[str, Any]]:
     """Every run's attributes and datasets as plain numpy/python values (a campaign's
     not yet merged parts included)."""
-    import h5py
-
     path = Path(path)
     files = [path]
     parts = path.with_name(path.name + ".parts")
@@ -155,9 +155,6 @@ class CampaignStore:
 
     def __init__(self, path: str | Path, attrs: dict[str, Any] | None = None,
                  with_configuration: bool = False, merge_every_s: float = 600.0):
-        import fcntl
-        import time
-
         self.path = Path(path)
         self.parts = self.path.with_name(self.path.name + ".parts")
         self.attrs = dict(attrs or {})
@@ -192,8 +189,6 @@ class CampaignStore:
     def write_part(self, rid: str, fill) -> None:
         """Write run ``rid`` whole as its own part file (a temporary name, fsync, rename);
         ``fill(runs)`` writes the run's group into the part's ``runs`` group."""
-        import h5py
-
         self.parts.mkdir(exist_ok=True)
         tmp = self.parts / f".{rid}.tmp-{os.getpid()}"
         with h5py.File(tmp, "w") as fh:
@@ -204,10 +199,6 @@ class CampaignStore:
 
     def merge(self) -> None:
         """Fold every part into the campaign file (a new complete copy, then a rename)."""
-        import shutil
-
-        import h5py
-
         parts = sorted(self.parts.glob("*.h5")) if self.parts.exists() else []
         self._last_merge = self._clock()
         if not parts and self.path.exists():
@@ -246,8 +237,6 @@ class CampaignStore:
             self.parts.rmdir()
 
     def close(self) -> None:
-        import fcntl
-
         self.merge()
         fcntl.flock(self._lock, fcntl.LOCK_UN)
         self._lock.close()
@@ -269,8 +258,6 @@ def merge_campaigns(out: str | Path, sources) -> int:
     A run already in ``out`` is kept as it is (a run id names one scene, so both copies are
     the same scene).  Sources must come from a sweep file of the same name as ``out``'s.
     ``out`` is written like a sweep writes it: under its lock, as a complete new copy."""
-    import h5py
-
     out = Path(out)
     names = {}
     for path in [out, *sources] if out.exists() else list(sources):
@@ -322,8 +309,6 @@ def run_attributes(path: str | Path, keys=("status", "converged", "stop_ratio")
                    ) -> dict[str, dict[str, Any]]:
     """run_id -> the named attributes of every run in a campaign file and its unmerged parts,
     without reading any dataset (a missing status reads as "done", others as None)."""
-    import h5py
-
     path = Path(path)
     files = [path] if path.exists() else []
     parts = path.with_name(path.name + ".parts")

@@ -32,7 +32,10 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from .batch import Batch, shape_key
+from .integrate import TRACES
 from .scene import KEYS, InputError, Scene, SceneError, suggest, unknown_key
+from .store import CampaignStore, run_id
 
 #: XLA settings for one-thread workers: small systems run faster one per core than split
 #: over two (measured in the throughput benchmark), so a CPU cluster runs one per core.
@@ -88,8 +91,6 @@ def load_sweep(path: str | Path, overrides: dict[str, Any] | None = None) -> Cam
     overrides = dict(overrides or {})
     scenes: list[Scene] = []
     seen: set[str] = set()
-    from .store import run_id
-
     for number, combo in enumerate(combos):
         values = {**base, **combo, **overrides}
         seed = values.get("seed", KEYS["seed"][1])
@@ -148,8 +149,6 @@ def spread_order(n: int) -> list[int]:
 
 def group_by_shape(scenes: list[Scene]) -> list[list[Scene]]:
     """Scenes that can share one compiled batch, in campaign order."""
-    from .batch import shape_key
-
     groups: dict[tuple, list[Scene]] = {}
     for scene in scenes:
         groups.setdefault(shape_key(scene), []).append(scene)
@@ -207,8 +206,6 @@ def _pieces(group: list[Scene], size: int) -> list[list[Scene]]:
 def run_batch(scenes: list[Scene], width: int, capacity_multiplier: float = 1.25):
     """Run scenes of one shape as one refilled batch and return their results (the Dask
     task; also usable directly)."""
-    from .batch import Batch
-
     results = []
     Batch(scenes, width, results.append, capacity_multiplier=capacity_multiplier).run()
     return results
@@ -223,8 +220,6 @@ def run_campaign(campaign: Campaign, out: str | Path, batch: int = 16,
                  order: str = "spread") -> dict[str, Any]:
     """Run every scene of ``campaign`` that ``out`` does not hold yet; returns a summary.
     ``order``: "spread" (default; see :func:`spread_order`) or "file"."""
-    from .store import CampaignStore, run_id
-
     log = log or (lambda msg: print(msg, file=sys.stderr))
     if batch < 1:
         raise InputError("--batch", f"must be >= 1, got {batch}")
@@ -262,16 +257,11 @@ def run_campaign(campaign: Campaign, out: str | Path, batch: int = 16,
         progress.show(final=True)
     finally:
         store.close()
-    from .integrate import TRACES
-
     return {"stored": len(stored), "already": already, "groups": len(groups),
             "traces": sum(TRACES.values())}
 
 
 def _run_local(groups, batch, keep, progress, deadline, log) -> None:
-    from .batch import Batch
-    from .integrate import TRACES
-
     for group in groups:
         if deadline is not None and time.monotonic() > deadline:
             log("time limit reached: the remaining runs stay pending (rerun to resume)")
@@ -299,6 +289,7 @@ def _run_local(groups, batch, keep, progress, deadline, log) -> None:
 def _dask_client(scheduler, workers, stack: contextlib.ExitStack):
     """A client and, without a scheduler address, the LocalCluster it runs on; ``stack``
     closes them and removes the cluster's scratch space."""
+    # Dask is the optional "cluster" extra: imported only when asked for.
     from distributed import Client, LocalCluster
 
     if scheduler:
@@ -321,7 +312,7 @@ def _dask_client(scheduler, workers, stack: contextlib.ExitStack):
 
 def _run_dask(groups, batch, keep, progress, scheduler, workers, task_size, deadline,
               log) -> None:
-    from distributed import as_completed
+    from distributed import as_completed  # the optional extra, as in _dask_client
 
     with contextlib.ExitStack() as stack:
         client = _dask_client(scheduler, workers, stack)

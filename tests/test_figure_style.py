@@ -80,14 +80,11 @@ def test_legend_markers_are_open_when_every_point_is_flagged():
 
     analysis = Analysis()
     analysis.table = table
-    ctx = figures._Ctx({}, analysis, plt)
+    ctx = figures._Ctx({}, analysis)
     draw = dict(figures.FIGURES)["e_vs_p"]
     figure = draw(ctx)
-    try:
-        (legend,) = figure.legends
-        handles = legend.legend_handles
-        assert len(handles) == 3  # two sigma_c and "flagged (open)"
-        assert all(h.get_markerfacecolor() == "none" for h in handles)
-        assert figure.axes[0].get_ylabel() == "void ratio $e$"
-    finally:
-        plt.close(figure)
+    (legend,) = figure.legends
+    handles = legend.legend_handles
+    assert len(handles) == 3  # two sigma_c and "flagged (open)"
+    assert all(h.get_markerfacecolor() == "none" for h in handles)
+    assert figure.axes[0].get_ylabel() == "void ratio $e$"
