@@ -844,7 +844,10 @@ def _collapses(t, notes: list[str]) -> dict[str, dict[str, float]]:
     damp = t["family"] == "damping"
     if np.any(damp):
         p0, e0 = t["pressure"][damp][0], t["sigma_e"][damp][0]
-        ok = np.asarray([not ({"failed", "deformable"} & set(f.split(","))) for f in t["flags"]])
+        # Outliers of the main fit stay (the damping runs are not in it), but a run still
+        # compacting at the cap has no final e to collapse.
+        unusable = {"failed", "not_converged", "deformable"}
+        ok = np.asarray([not (unusable & set(f.split(","))) for f in t["flags"]])
         rows = ((damp | (t["family"] == "main")) & np.isclose(t["pressure"], p0)
                 & np.isclose(t["sigma_e"], e0) & ok)
         a, es = t["alpha_n"][rows], t["eta_star"][rows]

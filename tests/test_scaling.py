@@ -227,3 +227,21 @@ def test_fit_reads_several_files_as_one_set_of_runs(tmp_path, capsys):
     pieces = json.loads(out.read_text())
     assert pieces["n_runs"] == len(runs)
     assert pieces == whole
+
+
+def test_the_damping_collapse_leaves_out_runs_stopped_by_the_cap():
+    truth = campaigns.TRUTHS["a"]
+    runs = campaigns.runs_for(truth, np.random.default_rng(4))
+    family = campaigns.runs_for(truth, np.random.default_rng(5), pressure=[0.1],
+                                sigma_e=[1e4])
+    for k, (rid, run) in enumerate(sorted(family.items())):
+        run["attrs"]["alpha_n"] = (0.125, 0.5)[k % 2]
+        runs["damping-" + rid] = run
+    stalled = dict(next(iter(family.values()))["attrs"], alpha_n=0.75, converged=False,
+                   void_ratio=3.0, packing_fraction=0.25)
+    base = scaling.analyse(runs, bootstrap=20).collapse
+    with_stalled = {**runs, "damping-stalled": {"attrs": stalled}}
+    key = "damping_void_ratio_vs_alpha_n_eta_star"
+    assert scaling.analyse(with_stalled, bootstrap=20).collapse[key] == base[key]
+    kept = scaling.analyse(with_stalled, bootstrap=20, include_unconverged=True).collapse
+    assert kept[key]["n"] == base[key]["n"] + 1
