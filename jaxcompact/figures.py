@@ -199,10 +199,11 @@ class _Ctx:
         if not self.t["used"][i] and len(x):
             ax.plot(x[-1:], y[-1:], "o", mfc="none", mec=line.get_color(), ms=6)
 
-    def by_eta_star(self, rows, k) -> np.ndarray:
-        """Up to k of rows spread over eta* (main family preferred)."""
+    def by_eta_star(self, rows, k, prefer_main=True) -> np.ndarray:
+        """Up to k of rows spread over eta* (main family preferred, unless not asked)."""
         rows = rows & np.isfinite(self.t["eta_star"]) & (self.t["eta_star"] > 0)
-        rows = rows & self.main if np.any(rows & self.main) else rows
+        if prefer_main and np.any(rows & self.main):
+            rows = rows & self.main
         idx = np.flatnonzero(rows)
         return _spread(idx[np.argsort(self.t["eta_star"][idx], kind="stable")], k)
 
@@ -459,7 +460,9 @@ def fig_force_pdf(ctx):
     t = ctx.t
     ok = ctx.having("final", "contacts") & (np.isfinite(t["beta_plus"])
                                             | np.isfinite(t["beta_minus"]))
-    if not len(idx := ctx.by_eta_star(ok, 4)):
+    # Every run with stored contacts, whatever its family: the PDF's shape is a matter of
+    # adhesion, and the stored configurations may come from any family.
+    if not len(idx := ctx.by_eta_star(ok, 6, prefer_main=False)):
         raise _Skip("no run has stored contacts with a fitted force tail")
     fig, (ax,) = ctx.figure(1, 1, w=5.4)
     colour, edges, drawn = ctx.eta_star_colours(fig, [ax], idx), np.linspace(-1, 3, 41), []
