@@ -29,7 +29,7 @@ import h5py
 from peer_scene import reduced_configuration, scene_keys
 from side_by_side import package_tree
 
-from jaxcompact.scene import Scene
+from jaxcompact.scene import load_scene
 
 PROFILE = {
     "imports": re.compile(r"imports \(Python, JAX, jaxcompact\)\s+([\d.]+) s"),
@@ -43,7 +43,7 @@ RUN = "import sys\nfrom jaxcompact.cli import main\nsys.exit(main(sys.argv[1:]))
 
 def write_scene(directory: Path, n: int, steps: int, dtype: str) -> Path:
     keys = dict(scene_keys(n, dtype), max_steps=steps, skin=0.2, series_every=500)
-    scene = Scene(**keys)
+    scene = load_scene(None, keys)
     config = reduced_configuration(n)
     state = directory / "peer_state.h5"
     with h5py.File(state, "w") as fh:
