@@ -15,6 +15,10 @@ rule, agitation, pair damping), then by N and seed.  For each N:
   e_r, with the dense and plateau points of the same N and seed as e_min and e_max;
 * the number of runs and how many converged.
 
+The fits use the sizes below N = 17 657; a pair run at that size is printed beside their
+prediction, with de_r estimated from the e_max - e_min span of the largest smaller size
+when the dense and plateau points were not run there.
+
 The extrapolation fits de (and de_r) over the sizes by least squares in two forms that
 three sizes cannot tell apart well: linear in the box side L ~ N^(1/3) (growth without
 bound, the form the first probes suggested), and de(inf) - a / L (a finite-size
@@ -122,7 +126,8 @@ def main(argv=None) -> int:
         print("| N | seeds | runs (conv.) | e dense | e plateau | e sigma_e 500 | "
               "e sigma_e 2e5 | de | de_r |")
         print("|---" * 9 + "|")
-        sizes, de_all, der_all = [], [], []
+        sizes, de_all, der_all, measured = [], [], [], []
+        spans: dict[int, list[float]] = {n: [] for n, _ in by_size}
         for n in sorted({n for n, _ in by_size}):
             seeds = sorted(s for m, s in by_size if m == n)
             cols = {k: [] for k in ("dense", "plateau", "soft", "stiff", "de", "de_r")}
@@ -137,12 +142,18 @@ def main(argv=None) -> int:
                 if "soft" in e and "stiff" in e:
                     de = e["soft"] - e["stiff"]
                     cols["de"].append(de)
-                    sizes.append(n)
-                    de_all.append(de)
+                    if n < REFERENCE_N:  # the reference size is what the fits predict
+                        sizes.append(n)
+                        de_all.append(de)
+                    else:
+                        measured.append((seed, de))
                     if "dense" in e and "plateau" in e:
                         der = de / (e["plateau"] - e["dense"])
                         cols["de_r"].append(der)
-                        der_all.append((n, der))
+                        if n < REFERENCE_N:
+                            der_all.append((n, der))
+                    if "dense" in e and "plateau" in e and n < REFERENCE_N:
+                        spans[n].append(e["plateau"] - e["dense"])
             print(f"| {n} | {', '.join(map(str, seeds))} | {runs} ({conv}) | "
                   + " | ".join(_fmt(cols[k]) for k in ("dense", "plateau", "soft", "stiff",
                                                         "de", "de_r")) + " |")
@@ -154,6 +165,17 @@ def main(argv=None) -> int:
             lin, inv = fits([n for n, _ in der_all], [v for _, v in der_all])
             print(f"de_r at N = {REFERENCE_N}: {lin:.3f} (linear in L), {inv:.3f} "
                   f"(de_r(inf) - a/L)")
+        for seed, de in measured:
+            print(f"measured at N = {REFERENCE_N} (seed {seed}): de {de:.3f}", end="")
+            near = max((n for n, v in spans.items() if v), default=None)
+            if near is None:
+                print()
+                continue
+            # Without the dense and plateau points at this size: the span of the largest
+            # smaller size, an estimate only (the span moved by 0.03 from 500 to 5000).
+            span = float(np.mean(spans[near]))
+            print(f"; de_r about {de / span:.3f} with the e_max - e_min of N = {near} "
+                  f"({span:.3f})")
     return 0
 
 
