@@ -200,7 +200,7 @@ class _Ctx:
             ax.plot(x[-1:], y[-1:], "o", mfc="none", mec=line.get_color(), ms=6)
 
     def by_eta_star(self, rows, k, prefer_main=True) -> np.ndarray:
-        """Up to k of rows spread over eta* (main family preferred, unless not asked)."""
+        """Up to k of rows spread over eta* (the main family's rows first if prefer_main)."""
         rows = rows & np.isfinite(self.t["eta_star"]) & (self.t["eta_star"] > 0)
         if prefer_main and np.any(rows & self.main):
             rows = rows & self.main
