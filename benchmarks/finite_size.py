@@ -148,12 +148,11 @@ def main(argv=None) -> int:
                     else:
                         measured.append((seed, de))
                     if "dense" in e and "plateau" in e:
-                        der = de / (e["plateau"] - e["dense"])
-                        cols["de_r"].append(der)
+                        span = e["plateau"] - e["dense"]
+                        cols["de_r"].append(de / span)
                         if n < REFERENCE_N:
-                            der_all.append((n, der))
-                    if "dense" in e and "plateau" in e and n < REFERENCE_N:
-                        spans[n].append(e["plateau"] - e["dense"])
+                            der_all.append((n, de / span))
+                            spans[n].append(span)
             print(f"| {n} | {', '.join(map(str, seeds))} | {runs} ({conv}) | "
                   + " | ".join(_fmt(cols[k]) for k in ("dense", "plateau", "soft", "stiff",
                                                         "de", "de_r")) + " |")
