@@ -16,8 +16,15 @@ rule, agitation, pair damping), then by N and seed.  For each N:
 * the number of runs and how many converged.
 
 The fits use the sizes below N = 17 657; a pair run at that size is printed beside their
-prediction, with de_r estimated from the e_max - e_min span of the largest smaller size
-when the dense and plateau points were not run there.
+prediction.  Its de_r uses the dense and plateau points run at that size, and where one
+was not run, that point's two extrapolations from the smaller sizes (printed as a range).
+
+    python benchmarks/finite_size.py data/finite_size*.h5 --main-slice data/table1_cpu.h5 \
+        --rate 500=0.9 --rate 17657=0.23
+
+also predicts the cost of a campaign's main slice (p = 0.1 MPa, all sigma_c x sigma_e) at
+each size: the N = 500 runs' steps grown by the series' median step growth to that size,
+and hours at the per-core rates given (measured rates: README, Performance).
 
 The extrapolation fits de (and de_r) over the sizes by least squares in two forms that
 three sizes cannot tell apart well: linear in the box side L ~ N^(1/3) (growth without
@@ -62,7 +69,7 @@ def _point(a) -> str | None:
 
 
 def load(paths, measure: str):
-    """{protocol: {(N, seed): {point: (e, converged)}}}"""
+    """{protocol: {(N, seed): {point: (e, converged, steps)}}}"""
     prefix = "bulk_" if measure == "bulk" else ""
     out: dict[tuple, dict[tuple, dict[str, tuple]]] = {}
     for path in paths:
@@ -78,7 +85,8 @@ def load(paths, measure: str):
                         str(a.get("pair_damping_mass", "particle")))
             key = (int(a["n_particles"]), int(a["seed"]))
             out.setdefault(protocol, {}).setdefault(key, {})[point] = (
-                float(a[prefix + "void_ratio"]), bool(a.get("converged", False)))
+                float(a[prefix + "void_ratio"]), bool(a.get("converged", False)),
+                int(a["steps"]))
     return out
 
 
@@ -112,11 +120,100 @@ def describe(protocol) -> str:
             f"wall mass {rule}, p_k = {p_k:.3g} MPa, pair damping {damping} mass")
 
 
+
+def _endpoint(by_size, point: str):
+    """e of a dense or plateau point at the reference size: (low, high, how).  Measured
+    (mean over the seeds run there) when it ran; otherwise the two fits over the smaller
+    sizes bracket it (the span moved by 0.03-0.06 between N = 500 and 5000, so the span
+    of the largest smaller size is not the value at the reference size)."""
+    here = [got[point][0] for (n, _), got in by_size.items()
+            if n == REFERENCE_N and point in got]
+    if here:
+        e = float(np.mean(here))
+        return e, e, f"measured {e:.3f}"
+    sizes = [n for (n, _), got in by_size.items() if n < REFERENCE_N and point in got]
+    values = [got[point][0] for (n, _), got in by_size.items()
+              if n < REFERENCE_N and point in got]
+    lin, inv = fits(sizes, values)
+    if not (np.isfinite(lin) and np.isfinite(inv)):
+        return math.nan, math.nan, "not run, too few sizes to extrapolate"
+    return min(lin, inv), max(lin, inv), f"extrapolated {lin:.3f} / {inv:.3f}"
+
+
+def reference_de_r(de: float, by_size) -> str:
+    """de_r of a pair at the reference size, with e_max and e_min measured there or,
+    where not run, extrapolated (the range over the two fits)."""
+    p_lo, p_hi, p_how = _endpoint(by_size, "plateau")
+    d_lo, d_hi, d_how = _endpoint(by_size, "dense")
+    if not all(map(np.isfinite, (p_lo, p_hi, d_lo, d_hi))):
+        return f"not known (plateau {p_how}, dense {d_how})"
+    widest, narrowest = p_hi - d_lo, p_lo - d_hi
+    if math.isclose(widest, narrowest):
+        value = f"{de / widest:.3f}"
+    else:
+        value = f"{de / widest:.3f}-{de / narrowest:.3f}"
+    return f"{value} (e plateau {p_how}, e dense {d_how})"
+
+
+def main_slice_cost(path, by_size, rates) -> None:
+    """Predicted cost of a campaign's main slice (p = 0.1 MPa, every sigma_c x sigma_e)
+    at each size of the series: each run's steps at N = 500 (the campaign file) times the
+    median growth of the series' step counts from N = 500 to that size, capped at the
+    run's max_steps, times N; hours at a per-core rate given with --rate."""
+    steps_500, caps = [], []
+    for _, run in read_runs(path).items():
+        a = run["attrs"]
+        if int(a["n_particles"]) != 500 or not _close(a["pressure_mpa"], 0.1):
+            continue
+        cap = int(a["max_steps"])
+        # A run that never finished (crawling, failed) is counted at the cap.
+        done = a.get("status") == "done"
+        steps_500.append(int(a["steps"]) if done else cap)
+        caps.append(cap)
+    if not steps_500:
+        print(f"no N = 500, p = 0.1 run in {path}")
+        return
+    print(f"main slice of {Path(path).name}: {len(steps_500)} runs at N = 500, "
+          f"{sum(steps_500) / len(steps_500):.0f} steps per run\n")
+    print("| N | step growth from N = 500 (median, [range]) | steps per run | "
+          "particle-steps | per-core rate | core-hours |")
+    print("|---" * 6 + "|")
+    for n in sorted({n for n, _ in by_size}):
+        growth = []
+        for (m, seed), got in by_size.items():
+            base = by_size.get((500, seed), {})
+            if m != n:
+                continue
+            for point, (_, _, steps) in got.items():
+                if point in base:
+                    growth.append(steps / base[point][2])
+        if not growth:
+            continue
+        g = float(np.median(growth))
+        steps = [min(cap, s * g) for s, cap in zip(steps_500, caps, strict=True)]
+        work = n * sum(steps)
+        rate = rates.get(n)
+        hours = f"{work / (rate * 1e6) / 3600:.0f}" if rate else "-"
+        rate_txt = f"{rate:g} M/s" if rate else "-"
+        print(f"| {n} | {g:.2f} [{min(growth):.2f}, {max(growth):.2f}] | "
+              f"{sum(steps) / len(steps):.0f} | {work:.2e} | {rate_txt} | {hours} |")
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("files", nargs="+")
     parser.add_argument("--measure", choices=("box", "bulk"), default="box")
+    parser.add_argument("--main-slice", metavar="CAMPAIGN.h5",
+                        help="also predict the cost of this N = 500 campaign's main slice "
+                        "(p = 0.1 MPa) at each size of the series")
+    parser.add_argument("--rate", action="append", default=[], metavar="N=M",
+                        help="per-core rate at N in M particle-steps/s, for the cost in "
+                        "hours (may repeat)")
     args = parser.parse_args(argv)
+    try:
+        args.rate = {int(k): float(v) for k, v in (r.split("=") for r in args.rate)}
+    except ValueError:
+        parser.error("--rate takes N=M, e.g. 17657=0.23")
     data = load(args.files, args.measure)
     if not data:
         raise SystemExit("no run of the finite-size points in " + ", ".join(args.files))
@@ -127,7 +224,6 @@ def main(argv=None) -> int:
               "e sigma_e 2e5 | de | de_r |")
         print("|---" * 9 + "|")
         sizes, de_all, der_all, measured = [], [], [], []
-        spans: dict[int, list[float]] = {n: [] for n, _ in by_size}
         for n in sorted({n for n, _ in by_size}):
             seeds = sorted(s for m, s in by_size if m == n)
             cols = {k: [] for k in ("dense", "plateau", "soft", "stiff", "de", "de_r")}
@@ -135,7 +231,7 @@ def main(argv=None) -> int:
             for seed in seeds:
                 got = by_size[(n, seed)]
                 runs += len(got)
-                conv += sum(c for _, c in got.values())
+                conv += sum(c for _, c, _ in got.values())
                 e = {k: v[0] for k, v in got.items()}
                 for k in ("dense", "plateau", "soft", "stiff"):
                     cols[k].append(e.get(k, math.nan))
@@ -152,7 +248,6 @@ def main(argv=None) -> int:
                         cols["de_r"].append(de / span)
                         if n < REFERENCE_N:
                             der_all.append((n, de / span))
-                            spans[n].append(span)
             print(f"| {n} | {', '.join(map(str, seeds))} | {runs} ({conv}) | "
                   + " | ".join(_fmt(cols[k]) for k in ("dense", "plateau", "soft", "stiff",
                                                         "de", "de_r")) + " |")
@@ -165,16 +260,11 @@ def main(argv=None) -> int:
             print(f"de_r at N = {REFERENCE_N}: {lin:.3f} (linear in L), {inv:.3f} "
                   f"(de_r(inf) - a/L)")
         for seed, de in measured:
-            print(f"measured at N = {REFERENCE_N} (seed {seed}): de {de:.3f}", end="")
-            near = max((n for n, v in spans.items() if v), default=None)
-            if near is None:
-                print()
-                continue
-            # Without the dense and plateau points at this size: the span of the largest
-            # smaller size, an estimate only (the span moved by 0.03 from 500 to 5000).
-            span = float(np.mean(spans[near]))
-            print(f"; de_r about {de / span:.3f} with the e_max - e_min of N = {near} "
-                  f"({span:.3f})")
+            print(f"measured at N = {REFERENCE_N} (seed {seed}): de {de:.3f}; de_r "
+                  + reference_de_r(de, by_size))
+        if args.main_slice:
+            print()
+            main_slice_cost(args.main_slice, by_size, args.rate)
     return 0
 
 
