@@ -120,7 +120,6 @@ def describe(protocol) -> str:
             f"wall mass {rule}, p_k = {p_k:.3g} MPa, pair damping {damping} mass")
 
 
-
 def _endpoint(by_size, point: str):
     """e of a dense or plateau point at the reference size: (low, high, how).  Measured
     (mean over the seeds run there) when it ran; otherwise the two fits over the smaller
