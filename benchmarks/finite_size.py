@@ -213,6 +213,9 @@ def main(argv=None) -> int:
         args.rate = {int(k): float(v) for k, v in (r.split("=") for r in args.rate)}
     except ValueError:
         parser.error("--rate takes N=M, e.g. 17657=0.23")
+    missing = [f for f in [*args.files, args.main_slice] if f and not Path(f).is_file()]
+    if missing:
+        parser.error("no such file: " + ", ".join(missing))
     data = load(args.files, args.measure)
     if not data:
         raise SystemExit("no run of the finite-size points in " + ", ".join(args.files))
