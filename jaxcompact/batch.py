@@ -35,7 +35,7 @@ from .forces import pair_geometry
 from .integrate import converged, make_batched_advance
 from .neighbors import make_neighbor_fns, on_new_list
 from .scene import Scene
-from .walls import near_wall_slots
+from .walls import near_wall_slots, nearest_walls
 
 
 def shape_key(scene: Scene, box=None) -> tuple:
@@ -327,7 +327,7 @@ class Batch:
 
     # --- host loop --------------------------------------------------------------------
     def _snapshots(self, which) -> dict[int, dict[str, Any]]:
-        step, kinetic, elastic, walls, count = (
+        step, kinetic, elastic, walls, count, wall_count, bonded = (
             np.asarray(a) for a in self._probe(self.states, self.neighbors.idx, self.params))
         out = {}
         for i in which:
@@ -341,6 +341,8 @@ class Batch:
                 "kinetic": float(kinetic[i]),
                 "elastic": float(elastic[i]),
                 "walls": w,
+                "wall_contacts": int(wall_count[i]),
+                "adhesion": float(bonded[i]),
             }
         return out
 
@@ -497,12 +499,20 @@ def _make_probe(physics):
     if physics in _PROBES:
         return _PROBES[physics]
     jax = simulation._jax()
-    def probe(state, idx):
+    def probe(state, idx, params):
         gap, _, _, _ = pair_geometry(state.positions, idx)
         rows = jnp.arange(idx.shape[0])
         touching = (gap < 0) & (rows[None, :] < idx.T)
-        return state.step, state.kinetic, state.elastic, state.walls, jnp.sum(touching)
+        wall_gap, _ = nearest_walls(state.positions, state.walls)
+        wall_touching = wall_gap < 0
+        # The adhesion's potential energy released by the bonds now formed: f_c times the
+        # overlap of every adhesive contact (the work the pull did closing them).
+        bonded = jnp.sum(jnp.where(touching, -gap, 0.0)) if physics.adhesion else 0.0
+        if physics.wall_adhesion:
+            bonded = bonded + jnp.sum(jnp.where(wall_touching, -wall_gap, 0.0))
+        return (state.step, state.kinetic, state.elastic, state.walls, jnp.sum(touching),
+                jnp.sum(wall_touching), params.fc * bonded)
 
     batched = jax.jit(jax.vmap(probe))
-    _PROBES[physics] = fn = (lambda states, idx, params: batched(states, idx))
-    return fn
+    _PROBES[physics] = batched
+    return batched

@@ -10,6 +10,7 @@ stored results without a device.
 * :func:`force_tail_exponents`, :func:`force_pdf` -- the two exponential tails of the
   PDF of f_n/f_c and a histogram for plotting.
 * :func:`coordination` -- Z, Z+ and Z- from the particle-particle normal forces.
+* :func:`regime_times` -- when the particles aggregate against when the walls arrive.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ __all__ = [
     "force_tail_exponents",
     "force_pdf",
     "coordination",
+    "regime_times",
     "SPHERE_BOX_VOLUME_ABS_ERROR",
     "MIN_TAIL_SAMPLES",
 ]
@@ -559,3 +561,54 @@ def bulk_measures(positions: ArrayLike, box_lo: ArrayLike, box_hi: ArrayLike,
     else:
         out["bulk_beta_plus"] = out["bulk_beta_minus"] = nan
     return out
+
+
+# ---------------------------------------------------------------------------------------
+# Regime: aggregation against wall arrival
+# ---------------------------------------------------------------------------------------
+
+#: Z at which the particles count as aggregated (a loose network, well below jamming).
+AGGREGATED_Z = 3.0
+
+
+def _first_crossing(time: np.ndarray, values: np.ndarray, level: float) -> float:
+    """The first time ``values`` reaches ``level``, linearly interpolated between the two
+    samples around it; NaN if it never does (0 if it starts there)."""
+    above = np.nonzero(values >= level)[0]
+    if not len(above):
+        return float("nan")
+    k = int(above[0])
+    if k == 0:
+        return float(time[0])
+    t0, t1, v0, v1 = time[k - 1], time[k], values[k - 1], values[k]
+    return float(t0 + (t1 - t0) * (level - v0) / (v1 - v0))
+
+
+def regime_times(time: ArrayLike, Z: ArrayLike, walls: ArrayLike,
+                 diameter: float = 1.0) -> dict[str, float]:
+    """Which comes first: the particles' aggregation or the walls' arrival (SPEC 1).
+
+    ``aggregation_time`` is the first time Z reaches :data:`AGGREGATED_Z`.
+    ``wall_travel_time`` is the first time the walls' mean |displacement| from their start
+    reaches half of its largest value in the run: the time scale of the walls' approach.
+    (A fixed distance does not serve: in a 500-particle box the walls of a loose run move
+    0.2-0.3 d in all, and a box that first expands moves them outwards.)  Their ratio
+    ``wall_over_aggregation`` is below 1 when the walls sweep the particles together before
+    these aggregate on their own, and above 1 in the regime the reference describes at low
+    p.  Read from the time series (``series_every`` sets the resolution), interpolated
+    linearly between samples; NaN where a level is never reached.
+
+    Args:
+        time: (k,) sample times, any unit (the results come in it).
+        Z: (k,) coordination numbers.
+        walls: (k, 6) wall positions (lo x, y, z, hi x, y, z), in the unit of ``diameter``.
+    """
+    time = np.asarray(time, np.float64)
+    walls = np.asarray(walls, np.float64)
+    travel = np.mean(np.abs(walls - walls[0]), axis=1) / diameter
+    aggregation = _first_crossing(time, np.asarray(Z, np.float64), AGGREGATED_Z)
+    arrival = (_first_crossing(time, travel, 0.5 * float(travel.max()))
+               if travel.max() > 0 else float("nan"))
+    return {"aggregation_time": aggregation, "wall_travel_time": arrival,
+            "wall_over_aggregation": arrival / aggregation if aggregation > 0
+            else float("nan")}

@@ -546,7 +546,13 @@ class Compaction:
             "kinetic_energy": np.array([s["kinetic"] for s in samples]) * force_unit * d,
             "elastic_energy": np.array([s["elastic"] for s in samples]) * force_unit * d,
             "walls": np.array([s["walls"] for s in samples]) * d,
+            "n_wall_contacts": np.array([s["wall_contacts"] for s in samples], np.int64),
+            "adhesion_energy": np.array([s["adhesion"] for s in samples]) * force_unit * d,
         }
+        regime = measure.regime_times(series["time"], series["Z"], series["walls"], d)
+        scalars["aggregation_time_s"] = regime["aggregation_time"]
+        scalars["wall_travel_time_s"] = regime["wall_travel_time"]
+        scalars["wall_over_aggregation"] = regime["wall_over_aggregation"]
         contact_table = np.column_stack([
             contacts["i"].astype(np.float64), contacts["j"].astype(np.float64),
             contacts["f_n"] * force_unit, contacts["f_t"] * force_unit,
@@ -596,7 +602,10 @@ def stationary(samples: list[dict[str, Any]], window: int, tol: float) -> bool:
     last = samples[-1]["step"]
     if last - samples[0]["step"] < window:
         return False
-    trailing = [s for s in samples if s["step"] >= last - window]
+    start = len(samples) - 1  # from the end: a long run's samples are many
+    while start > 0 and samples[start - 1]["step"] >= last - window:
+        start -= 1
+    trailing = samples[start:]
     for key in ("void_ratio", "Z"):
         values = np.array([s[key] for s in trailing])
         mean = np.mean(values)

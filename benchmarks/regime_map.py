@@ -1,0 +1,186 @@
+"""The regime map: which lever puts the particles' aggregation before the walls' arrival,
+and what each regime does to the findings of SPEC section 7.
+
+Every regime is `sweeps/regime_map.toml` with one lever set (`--set`), in its own file,
+one seed per file so that two pinned single-threaded processes (one per core) share the
+work evenly:
+
+    python benchmarks/regime_map.py run --seed 1 --cpu 0 &   # one per core
+    python benchmarks/regime_map.py run --seed 2 --cpu 1 &
+    python benchmarks/regime_map.py merge                    # data/regime_<name>.h5
+    python benchmarks/regime_map.py table [--measure bulk]
+
+`run` is resumable (each regime file is a campaign store): rerun it after a stop.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+SWEEP = ROOT / "sweeps" / "regime_map.toml"
+P0 = 0.01  # MPa, the lowest applied pressure
+
+#: name -> (lever, value shown, --set overrides); run in this order.
+REGIMES: dict[str, tuple[str, str, list[str]]] = {
+    "base": ("campaign", "areal (8.9), p_0/57", []),
+    "mass_1e4": ("m_w/m", "1e4", ["wall_mass_rule=\"ratio\"", "wall_mass_ratio=1e4"]),
+    "agitation_p0": ("p_k", "p_0", [f"kinetic_pressure_mpa={P0}"]),
+    "agitation_p0_10": ("p_k", "p_0/10", [f"kinetic_pressure_mpa={P0 / 10}"]),
+    "mass_1e3": ("m_w/m", "1e3", ["wall_mass_rule=\"ratio\"", "wall_mass_ratio=1e3"]),
+    "agitation_3p0": ("p_k", "3 p_0", [f"kinetic_pressure_mpa={3 * P0}"]),
+    "mass_1e5": ("m_w/m", "1e5", ["wall_mass_rule=\"ratio\"", "wall_mass_ratio=1e5"]),
+}
+
+SINGLE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+
+
+def piece(name: str, seed: int) -> Path:
+    return ROOT / "data" / f"regime_{name}_s{seed}.h5"
+
+
+def merged(name: str) -> Path:
+    return ROOT / "data" / f"regime_{name}.h5"
+
+
+def run(args) -> int:
+    env = dict(os.environ, XLA_FLAGS=SINGLE_THREAD)
+    names = args.only or list(REGIMES)
+    for name in names:
+        overrides = REGIMES[name][2]
+        command = ["jaxcompact", "sweep", str(SWEEP), "--out", str(piece(name, args.seed)),
+                   "--only", f"seed={args.seed}", "--batch", "1"]
+        for item in overrides:
+            command += ["--set", item]
+        if args.cpu is not None:
+            command = ["taskset", "-c", str(args.cpu)] + command
+        print(" ".join(command), flush=True)
+        code = subprocess.call(command, env=env)
+        if code not in (0, 1):
+            return code
+    return 0
+
+
+def merge(args) -> int:
+    for name in REGIMES:
+        parts = [str(p) for p in sorted(ROOT.glob(f"data/regime_{name}_s*.h5"))]
+        if not parts:
+            continue
+        target = merged(name)
+        if target.exists():
+            target.unlink()
+        subprocess.check_call(["jaxcompact", "merge", str(target), *parts])
+    return 0
+
+
+POINTS = [  # (label, sigma_c, p, sigma_e)
+    ("plateau 118 @ 0.01", 118.0, 0.01, 1e4),
+    ("plateau 118 @ 0.1", 118.0, 0.1, 1e4),
+    ("plateau 118 @ 1", 118.0, 1.0, 1e4),
+    ("plateau 400 @ 0.01", 400.0, 0.01, 1e4),
+    ("dense", 0.02297, 0.1, 1e4),
+    ("soft (3.03, 500)", 3.031, 0.1, 500.0),
+    ("stiff (3.03, 2e5)", 3.031, 0.1, 2e5),
+]
+
+
+def _close(a: float, b: float) -> bool:
+    return abs(a - b) <= 1e-6 * max(abs(a), abs(b))
+
+
+def _runs(name: str):
+    from jaxcompact.store import read_runs
+
+    path = merged(name)
+    files = [path] if path.exists() else sorted(ROOT.glob(f"data/regime_{name}_s*.h5"))
+    runs = []
+    for f in files:
+        runs += [r["attrs"] for r in read_runs(f).values() if r["attrs"]["status"] == "done"]
+    return runs
+
+
+def _at(runs, sigma_c, p, sigma_e):
+    return [r for r in runs if _close(r["sigma_c_mpa"], sigma_c)
+            and _close(r["pressure_mpa"], p) and _close(r["sigma_e_mpa"], sigma_e)]
+
+
+def _mean(runs, key):
+    values = [float(r[key]) for r in runs if math.isfinite(float(r[key]))]
+    return float(np.mean(values)) if values else float("nan")
+
+
+def _cell(runs, key, fmt="{:.3f}") -> str:
+    if not runs:
+        return "-"
+    text = fmt.format(_mean(runs, key))
+    capped = sum(not bool(r["converged"]) for r in runs)
+    if capped:
+        text += f" ({capped} cap)"
+    if len(runs) > 1:
+        values = [float(r[key]) for r in runs]
+        text += f" ±{(max(values) - min(values)) / 2:.3f}" if "e" in fmt or "f" in fmt else ""
+    return text
+
+
+def table(args) -> int:
+    e_key = "bulk_void_ratio" if args.measure == "bulk" else "void_ratio"
+    print(f"void ratio ({args.measure}); mean of the seeds, ± half their range; "
+          "'cap': runs stopped by max_steps")
+    header = ["regime", "lever"] + [label for label, *_ in POINTS]
+    print("| " + " | ".join(header) + " |")
+    print("|" + "---|" * len(header))
+    summary = []
+    for name, (lever, value, _) in REGIMES.items():
+        runs = _runs(name)
+        if not runs:
+            continue
+        cells = [_cell(_at(runs, *pt[1:]), e_key) for pt in POINTS]
+        print(f"| {name} | {lever} = {value} | " + " | ".join(cells) + " |")
+        e = {label: _mean(_at(runs, *pt[1:]), e_key) for label, *pt in POINTS}
+        e_min = e["dense"]
+        fall = ((e["plateau 118 @ 0.01"] - e["plateau 118 @ 1"])
+                / (e["plateau 118 @ 0.01"] - e_min))
+        de_r = ((e["soft (3.03, 500)"] - e["stiff (3.03, 2e5)"])
+                / (e["plateau 118 @ 0.1"] - e_min))
+        ratio = {label: _mean(_at(runs, *pt[1:]), "wall_over_aggregation")
+                 for label, *pt in POINTS}
+        summary.append((name, e["plateau 118 @ 0.01"], e["plateau 400 @ 0.01"], fall, de_r,
+                        ratio, len(runs)))
+    print()
+    print("relative fall = (e(118 @ 0.01) - e(118 @ 1)) / (e(118 @ 0.01) - e_dense); "
+          "de_r = (e_soft - e_stiff) / (e(118 @ 0.1) - e_dense); t_w/t_agg: wall "
+          "half-approach time over the time to Z = 3 (above 1: particles aggregate first)")
+    head = ["regime", "runs", "e 118 @ 0.01", "e 400 @ 0.01", "relative fall", "de_r"]
+    head += [f"t_w/t_agg {label}" for label, *_ in POINTS[:4]]
+    print("| " + " | ".join(head) + " |")
+    print("|" + "---|" * len(head))
+    for name, e118, e400, fall, de_r, ratio, n in summary:
+        cells = [name, str(n), f"{e118:.3f}", f"{e400:.3f}", f"{fall:.2f}", f"{de_r:.2f}"]
+        cells += [f"{ratio[label]:.2f}" for label, *_ in POINTS[:4]]
+        print("| " + " | ".join(cells) + " |")
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    p_run = sub.add_parser("run", help="run every regime for one seed (resumable)")
+    p_run.add_argument("--seed", type=int, required=True, choices=(1, 2))
+    p_run.add_argument("--cpu", type=int, help="pin to this core")
+    p_run.add_argument("--only", nargs="+", choices=list(REGIMES))
+    sub.add_parser("merge", help="fold each regime's seed files into data/regime_<name>.h5")
+    p_table = sub.add_parser("table", help="print the map")
+    p_table.add_argument("--measure", choices=("box", "bulk"), default="box")
+    args = parser.parse_args(argv)
+    return {"run": run, "merge": merge, "table": table}[args.command](args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
