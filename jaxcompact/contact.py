@@ -35,6 +35,7 @@ class Physics(NamedTuple):
     wall_friction: bool = True  # tangential springs between particles and walls
     predicted_damping: bool = True  # damping at predicted end-of-step velocities
     pair_float32: bool = False  # dtype "mixed": the pair law in float32 after the overlap
+    clamp: bool = False  # f_n = max(f_e + f_v, 0) - f_c: the damping never pulls
 
     @property
     def rotation(self) -> bool:
@@ -53,6 +54,8 @@ class Physics(NamedTuple):
             wall_friction=scene.wall_friction > 0,
             predicted_damping=scene.damping_velocity == "predicted",
             pair_float32=scene.dtype == "mixed",
+            # Without damping f_e >= 0 already: the clamp is absent from the program.
+            clamp=scene.normal_clamp and scene.alpha_n > 0,
         )
 
     def history_dtype(self, state_dtype):
@@ -119,6 +122,7 @@ def contact_law(
     adhesion: bool,
     damping: bool,
     gap_rate=None,
+    clamp: bool = False,
 ):
     """Forces of a batch of contacts.
 
@@ -133,6 +137,9 @@ def contact_law(
         passes the rate at velocities predicted to the end of the step, which makes the
         damping second order in dt, while the spring keeps the mid-step v_rel (the
         midpoint rule for its increment).
+      clamp: the elastic plus viscous force is set to zero where negative, before the
+        adhesion: f_n = max(f_e + f_v, 0) - f_c (the reference code's law, in which the
+        damping never pulls; only the adhesion does).
 
     Returns:
       f_n (...): normal force, positive = repulsive (0 out of contact);
@@ -150,6 +157,8 @@ def contact_law(
         if gap_rate is None:
             gap_rate = -dot(v_rel, normal)
         f_n = f_n - 2.0 * params.alpha_n * gap_rate
+        if clamp:
+            f_n = jnp.maximum(f_n, 0.0)
     if adhesion:
         f_n = f_n - params.fc
     f_n = jnp.where(touching, f_n, 0.0)

@@ -57,11 +57,11 @@ def _per_particle(vec):
 
 
 def _apply_law(gap, normal, v_rel, history, params: ContactParams, *, friction: bool,
-               adhesion: bool, damping: bool, gap_rate=None):
+               adhesion: bool, damping: bool, gap_rate=None, clamp: bool = False):
     """The contact law on (slot, N) contacts, summed into per-particle force and torque."""
     f_n, f_t, history, energy = contact_law(
         gap, normal, v_rel, history, params, friction=friction, adhesion=adhesion,
-        damping=damping, gap_rate=gap_rate)
+        damping=damping, gap_rate=gap_rate, clamp=clamp)
     force = scale(normal, -f_n)
     torque = None
     if friction:
@@ -134,7 +134,8 @@ def pair_forces(positions, velocities, spins, idx, history, params, physics: Phy
         gap_rate = -dot(tuple(v_cols[k][None, :] - v_partner[k] for k in range(3)), normal)
     force, torque, _, history, energy = _apply_law(
         gap, normal, v_rel, history, law, friction=physics.friction,
-        adhesion=physics.adhesion, damping=physics.damping, gap_rate=gap_rate)
+        adhesion=physics.adhesion, damping=physics.damping, gap_rate=gap_rate,
+        clamp=physics.clamp)
     energy = 0.5 * energy
     if physics.pair_float32:
         dt = positions.dtype
@@ -151,7 +152,7 @@ def contact_normal_forces(state, idx, params, physics: Physics):
                                     physics.friction)
     f_n, _, _, _ = contact_law(gap, normal, v_rel, None, contact_params(params),
                                friction=False, adhesion=physics.adhesion,
-                               damping=physics.damping)
+                               damping=physics.damping, clamp=physics.clamp)
     if physics.friction:
         f_t = params.kt * norm(state.history)
     else:
@@ -206,7 +207,8 @@ def wall_forces(positions, velocities, spins, walls, wall_velocities, wall_histo
         gap_rate = -dot(relative(damp_v, predicted[1]), normal)
     force, torque, f_n, history, energy = _apply_law(
         gap, normal, v_rel, history, contact_params(params, wall=True), friction=frictional,
-        adhesion=physics.wall_adhesion, damping=physics.damping, gap_rate=gap_rate)
+        adhesion=physics.wall_adhesion, damping=physics.damping, gap_rate=gap_rate,
+        clamp=physics.clamp)
     if slots is None:
         return force, torque, forces_on_walls(f_n.T, near_hi.T), history, energy
     # Padding slots (index N) are dropped: every real particle appears once.

@@ -120,6 +120,9 @@ KEYS: dict[str, tuple[type | tuple[type, ...], Any, str]] = {
     "damping_velocity": (str, "predicted", '"predicted" (damping at the end-of-step velocity '
                          'predicted from the last forces: second order) or "half_step" (at the '
                          "half-step velocity, as LAMMPS nve/sphere: first order)"),
+    "normal_clamp": (bool, False, "whether the elastic plus viscous normal force is clamped "
+                     "at zero before the adhesion, f_n = max(f_e + f_v, 0) - f_c (the "
+                     "reference code's law: the damping never pulls)"),
     "diameter_m": ((int, float), 1.0e-4, "particle diameter d [m] (> 0)"),
     "density_kg_m3": ((int, float), 2500.0, "particle density rho [kg/m^3] (> 0)"),
     "walls": (str, "pressure", '"pressure" (walls pushed by p S) or "fixed" (walls never move)'),
@@ -193,6 +196,7 @@ class Scene:
     wall_friction: float
     pair_damping_mass: str
     damping_velocity: str
+    normal_clamp: bool
     diameter_m: float
     density_kg_m3: float
     walls: str

@@ -36,9 +36,17 @@ from .scene import InputError
 SCHEMA_VERSION = 1
 
 
+#: Scene keys added after campaigns were stored, at the value every earlier run had: a
+#: scene at that value keeps the name it had before the key existed, so old campaign files
+#: resume and merge with new code.
+LATER_KEYS = {"normal_clamp": False}
+
+
 def run_id(scene) -> str:
     """A stable name for a scene: the same scene always maps to the same group."""
-    canonical = json.dumps(scene.to_dict(), sort_keys=True, default=str)
+    values = {k: v for k, v in scene.to_dict().items()
+              if not (k in LATER_KEYS and v == LATER_KEYS[k])}
+    canonical = json.dumps(values, sort_keys=True, default=str)
     return "run-" + hashlib.sha1(canonical.encode()).hexdigest()[:12]
 
 
