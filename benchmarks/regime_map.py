@@ -2,15 +2,17 @@
 and what each regime does to the findings of SPEC section 7.
 
 Every regime is `sweeps/regime_map.toml` with one lever set (`--set`), in its own file,
-one seed per file so that two pinned single-threaded processes (one per core) share the
-work evenly:
+one seed per file.  Two pinned single-threaded processes, one per core, each work through
+a queue of (regime, seed) pieces: seed 1 of every regime first, then seed 2 of the regimes
+that decide (the base, and the two levers at the values the first pass singles out).
 
-    python benchmarks/regime_map.py run --seed 1 --cpu 0 &   # one per core
-    python benchmarks/regime_map.py run --seed 2 --cpu 1 &
-    python benchmarks/regime_map.py merge                    # data/regime_<name>.h5
+    python benchmarks/regime_map.py run --worker 0 &    # one per core
+    python benchmarks/regime_map.py run --worker 1 &
+    python benchmarks/regime_map.py run --pieces mass_1e4:2 agitation_p0:2   # more
+    python benchmarks/regime_map.py merge                 # data/regime_<name>.h5
     python benchmarks/regime_map.py table [--measure bulk]
 
-`run` is resumable (each regime file is a campaign store): rerun it after a stop.
+`run` is resumable (each piece is a campaign store): rerun it after a stop.
 """
 
 from __future__ import annotations
@@ -50,17 +52,29 @@ def merged(name: str) -> Path:
     return ROOT / "data" / f"regime_{name}.h5"
 
 
+#: the two cores' queues of (regime, seed) pieces, in order.
+QUEUES = {
+    0: [("base", 1), ("mass_1e4", 1), ("agitation_p0_10", 1), ("mass_1e3", 1),
+        ("mass_1e5", 1)],
+    1: [("agitation_p0", 1), ("base", 2), ("agitation_3p0", 1), ("agitation_p0", 2),
+        ("mass_1e4", 2)],
+}
+
+
 def run(args) -> int:
     env = dict(os.environ, XLA_FLAGS=SINGLE_THREAD)
-    names = args.only or list(REGIMES)
-    for name in names:
-        overrides = REGIMES[name][2]
-        command = ["jaxcompact", "sweep", str(SWEEP), "--out", str(piece(name, args.seed)),
-                   "--only", f"seed={args.seed}", "--batch", "1"]
-        for item in overrides:
+    if args.pieces:
+        pieces = [(name, int(seed)) for name, seed in (p.split(":") for p in args.pieces)]
+    else:
+        pieces = QUEUES[args.worker]
+    cpu = args.worker if args.cpu is None else args.cpu
+    for name, seed in pieces:
+        command = ["jaxcompact", "sweep", str(SWEEP), "--out", str(piece(name, seed)),
+                   "--only", f"seed={seed}", "--batch", "1"]
+        for item in REGIMES[name][2]:
             command += ["--set", item]
-        if args.cpu is not None:
-            command = ["taskset", "-c", str(args.cpu)] + command
+        if cpu is not None:
+            command = ["taskset", "-c", str(cpu)] + command
         print(" ".join(command), flush=True)
         code = subprocess.call(command, env=env)
         if code not in (0, 1):
@@ -171,10 +185,13 @@ def table(args) -> int:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
-    p_run = sub.add_parser("run", help="run every regime for one seed (resumable)")
-    p_run.add_argument("--seed", type=int, required=True, choices=(1, 2))
+    p_run = sub.add_parser("run", help="run a queue of (regime, seed) pieces (resumable)")
+    which = p_run.add_mutually_exclusive_group(required=True)
+    which.add_argument("--worker", type=int, choices=sorted(QUEUES),
+                       help="run this core's queue, pinned to it")
+    which.add_argument("--pieces", nargs="+", metavar="REGIME:SEED",
+                       help=f"run these pieces (regimes: {', '.join(REGIMES)})")
     p_run.add_argument("--cpu", type=int, help="pin to this core")
-    p_run.add_argument("--only", nargs="+", choices=list(REGIMES))
     sub.add_parser("merge", help="fold each regime's seed files into data/regime_<name>.h5")
     p_table = sub.add_parser("table", help="print the map")
     p_table.add_argument("--measure", choices=("box", "bulk"), default="box")
