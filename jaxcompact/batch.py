@@ -27,9 +27,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-# The module, not its names: simulation's Compaction.run is a batch of one, so the two
-# modules import each other, and names are looked up only when a batch runs.
-from . import measure, packing, simulation
+# One way only: simulation.Compaction.run is a batch of one and imports this module; a
+# batch builds and drives system.System members and never imports simulation.
+from . import measure, packing, system
 from .contact import Physics
 from .forces import pair_geometry
 from .integrate import converged, make_batched_advance
@@ -45,7 +45,7 @@ def shape_key(scene: Scene, box=None) -> tuple:
         box = tuple(np.round(np.asarray(box, np.float64), 9))
     elif scene.initial_state:
         with h5py.File(scene.initial_state, "r") as fh:
-            _, box_m = simulation.state_group(fh, scene.initial_state)
+            _, box_m = system.state_group(fh, scene.initial_state)
             box = tuple(np.round(box_m / scene.diameter_m, 9))
     else:
         box = tuple(np.round(packing.box_for(scene.n_particles, scene.initial_void_ratio), 9))
@@ -54,12 +54,12 @@ def shape_key(scene: Scene, box=None) -> tuple:
 
 
 def _scene(item) -> Scene:
-    return item.scene if isinstance(item, simulation.Compaction) else item
+    return item.scene if isinstance(item, system.System) else item
 
 
 def _shape(item) -> tuple:
     """shape_key of a scene, or of a prepared Compaction (whose box is its own)."""
-    if not isinstance(item, simulation.Compaction):
+    if not isinstance(item, system.System):
         return shape_key(item)
     return shape_key(item.scene, item.box0)
 
@@ -67,7 +67,7 @@ def _shape(item) -> tuple:
 class Member:
     """One run occupying a slot: its scene, the per-run pieces and its samples."""
 
-    def __init__(self, scene: Scene, compaction: simulation.Compaction, started: float):
+    def __init__(self, scene: Scene, compaction: system.System, started: float):
         self.scene = scene
         self.compaction = compaction
         self.samples: list[dict[str, Any]] = []
@@ -79,34 +79,35 @@ class Member:
 
 
 def _stack(trees):
-    jax = simulation._jax()
+    jax = system._jax()
     return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
 
 
 def _row(tree, i: int):
-    jax = simulation._jax()
+    jax = system._jax()
     return jax.tree_util.tree_map(lambda x: x[i], tree)
 
 
 def _set_row(tree, i: int, row):
-    jax = simulation._jax()
+    jax = system._jax()
     return jax.tree_util.tree_map(lambda full, x: full.at[i].set(x), tree, row)
 
 
 class Batch:
     """Run ``scenes`` (all of one :func:`shape_key`) through ``width`` refilled slots.
 
-    An item may also be a prepared :class:`~jaxcompact.simulation.Compaction`, which then
-    goes on from its current state: that is how a single run is a batch of width 1.
+    An item may also be a prepared :class:`~jaxcompact.system.System` (such as a
+    :class:`~jaxcompact.simulation.Compaction`), which then goes on from its current
+    state: that is how a single run is a batch of width 1.
     ``on_result(result)`` receives every finished run (done or failed) as soon as it ends;
     ``on_chunk(batch)`` is called after every chunk (progress).
     """
 
-    def __init__(self, scenes: Iterable[Scene | simulation.Compaction], width: int,
-                 on_result: Callable[[simulation.Result], None],
+    def __init__(self, scenes: Iterable[Scene | system.System], width: int,
+                 on_result: Callable[[system.Result], None],
                  on_chunk: Callable[[Batch], None] | None = None,
                  capacity_multiplier: float = 1.25):
-        jax = simulation._jax()
+        jax = system._jax()
         self.jax, self.jnp = jax, jnp
         self.pending = list(scenes)
         if not self.pending:
@@ -129,7 +130,7 @@ class Batch:
         self.physics = Physics.for_scene(first)
         self.skin = self.base_skin = first.skin
         # A prepared Compaction may have widened its skin already.
-        if isinstance(self.pending[0], simulation.Compaction):
+        if isinstance(self.pending[0], system.System):
             self.skin = self.pending[0].skin
         self.skin_increases = 0
         self.box0 = None
@@ -149,8 +150,8 @@ class Batch:
         self._converged = _batched_converged()
 
     # --- building members -------------------------------------------------------------
-    def _new_member(self, item: Scene | simulation.Compaction) -> Member:
-        if isinstance(item, simulation.Compaction):
+    def _new_member(self, item: Scene | system.System) -> Member:
+        if isinstance(item, system.System):
             compaction = item
             if self.neighbor_fns is None:
                 # Its own list (at the batch's skin, taken from it) is the template: no
@@ -160,15 +161,15 @@ class Batch:
                 self.template = compaction.neighbors
                 self.capacity = compaction.neighbors.idx.shape[1]
         else:
-            config = simulation.initial_configuration(item)
+            config = system.initial_configuration(item)
             if self.neighbor_fns is None:
                 self.box0 = np.asarray(config["box"], np.float64)
                 self.neighbor_fns = self._make_fns(self.box0, self.skin,
                                                    self.capacity_multiplier)
-            compaction = simulation.Compaction(item, configuration=config,
-                                    capacity_multiplier=self.capacity_multiplier,
-                                    neighbor_fns=self.neighbor_fns,
-                                    neighbor_template=self.template)
+            compaction = system.System(item, configuration=config,
+                                       capacity_multiplier=self.capacity_multiplier,
+                                       neighbor_fns=self.neighbor_fns,
+                                       neighbor_template=self.template)
         compaction.skin = self.skin
         positions = compaction.state.positions
         if self.template is None:
@@ -179,11 +180,11 @@ class Batch:
         # template, and the member's own list must come from that one (a list of the old
         # template may have another width and cannot be stacked with them).
         self._place_walls(compaction)
-        fresh = simulation._update_list(self.template, positions)
+        fresh = system._update_list(self.template, positions)
         if fresh.did_buffer_overflow:
             self._reallocate(extra=[positions])
             self._place_walls(compaction)  # at the near-wall width the reallocation chose
-            fresh = simulation._update_list(self.template, positions)
+            fresh = system._update_list(self.template, positions)
         compaction.state = on_new_list(compaction.state, compaction.neighbors.idx, fresh,
                                        compaction.state.wall_slots)
         compaction.neighbors = fresh
@@ -201,24 +202,24 @@ class Batch:
             if short > 0:
                 extra += short
                 continue
-            if not any(bool(simulation._update_list(template, x).did_buffer_overflow)
+            if not any(bool(system._update_list(template, x).did_buffer_overflow)
                        for x in positions):
                 self.capacity = template.idx.shape[1]
                 return template
-            extra += max(4, math.ceil((simulation.GROWTH - 1.0) * template.idx.shape[1]))
+            extra += max(4, math.ceil((system.GROWTH - 1.0) * template.idx.shape[1]))
 
     def _wall_need(self, compaction) -> int:
         state = compaction.state
         _, count = near_wall_slots(state.positions, state.walls, self.skin, 1)
-        return math.ceil(simulation.GROWTH * int(count)) + 16
+        return math.ceil(system.GROWTH * int(count)) + 16
 
     def _place_walls(self, compaction) -> None:
         """Give a member the batch's near-wall list (same width for everyone)."""
         need = self._wall_need(compaction)
         if self.wall_capacity == 0:
-            self.wall_capacity = None if need > simulation.WALL_LIST_LIMIT * self.n else need
+            self.wall_capacity = None if need > system.WALL_LIST_LIMIT * self.n else need
         elif self.wall_capacity is not None and need > self.wall_capacity:
-            self.wall_capacity = max(need, math.ceil(simulation.GROWTH * self.wall_capacity))
+            self.wall_capacity = max(need, math.ceil(system.GROWTH * self.wall_capacity))
             if self.states is not None:
                 self._reallocate(grow=False)
         state = compaction.state
@@ -264,16 +265,16 @@ class Batch:
             j = i if self.members[i] is not None else live[0]
             rows.append((_row(self.states, j), _row(self.neighbors, j)))
         positions = [state.positions for state, _ in rows] + list(extra or [])
-        at_least = math.ceil(simulation.GROWTH * self.capacity) if grow and self.capacity else 0
+        at_least = math.ceil(system.GROWTH * self.capacity) if grow and self.capacity else 0
         self.template = self._make_template(positions, at_least)
         if self.wall_capacity is not None:
             needs = [self._wall_need(_Holder(state)) for state, _ in rows]
             if max(needs) > self.wall_capacity:
                 self.wall_capacity = max(max(needs),
-                                         math.ceil(simulation.GROWTH * self.wall_capacity))
+                                         math.ceil(system.GROWTH * self.wall_capacity))
         states, lists = [], []
         for state, old in rows:
-            fresh = simulation._update_list(self.template, state.positions)
+            fresh = system._update_list(self.template, state.positions)
             slots = None
             if self.wall_capacity is not None:
                 slots, _ = near_wall_slots(state.positions, state.walls, self.skin,
@@ -290,7 +291,7 @@ class Batch:
     def _widen_skin(self, too_fast: np.ndarray) -> None:
         """Double the batch's skin (like a single run); members that outrun even the widest
         skin fail and the others go on."""
-        if self.skin >= simulation.MAX_SKIN:
+        if self.skin >= system.MAX_SKIN:
             for i in np.flatnonzero(too_fast):
                 member = self.members[i]
                 if member is not None:
@@ -303,7 +304,7 @@ class Batch:
         for i in np.flatnonzero(too_fast):
             if self.members[i] is not None:
                 self.members[i].needs_wide = True
-        self.skin = min(2.0 * self.skin, simulation.MAX_SKIN)
+        self.skin = min(2.0 * self.skin, system.MAX_SKIN)
         self.skin_increases += 1
         self.neighbor_fns = self._make_fns(self.box0, self.skin, self.capacity_multiplier)
         self.advance = self._make_advance(self.physics, self.skin, self.width)
@@ -368,7 +369,7 @@ class Batch:
         last = member.samples[-1]
         if converged[i]:
             self._finish(i, "energy")
-        elif scene.stop_rule == "stationary" and scene.stop_ratio > 0 and simulation.stationary(
+        elif scene.stop_rule == "stationary" and scene.stop_ratio > 0 and system.stationary(
                 member.samples, scene.stationary_window, scene.stationary_tol):
             self._finish(i, "stationary")
         elif last["step"] >= scene.max_steps:
@@ -487,7 +488,7 @@ class _Holder:
 
 @functools.cache
 def _batched_converged():
-    jax = simulation._jax()
+    jax = system._jax()
     return jax.jit(jax.vmap(converged))
 
 
@@ -498,7 +499,7 @@ def _make_probe(physics):
     """Compiled per-member step, energies, walls and pair-contact count (for samples)."""
     if physics in _PROBES:
         return _PROBES[physics]
-    jax = simulation._jax()
+    jax = system._jax()
     def probe(state, idx, params):
         gap, _, _, _ = pair_geometry(state.positions, idx)
         rows = jnp.arange(idx.shape[0])

@@ -1,8 +1,10 @@
-"""One compaction from a Scene: initial state, the host loop over compiled chunks, results.
+"""One system from a Scene: initial state, compiled stepping, neighbour-list reallocation,
+skin widening and the run's record (``System.result``).
 
-The host loop is the only Python that runs during a simulation: it calls the compiled
-chunk, samples the time series, reallocates the neighbour list when a rebuild overflowed,
-shows progress and applies the stop test's verdict.  Everything per step is compiled.
+The host loop that drives a system to its stop rules is ``batch.Batch`` (a campaign's
+many systems, or a single run as a batch of one); ``simulation.Compaction`` is a
+``System`` whose ``run`` is that batch of one.  This module imports neither, so the
+imports go one way: simulation -> batch -> system.
 """
 
 from __future__ import annotations
@@ -12,7 +14,6 @@ import math
 import os
 import sys
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -21,9 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-# batch imports this module too (the host loop drives Compactions); it is used by name only
-# when a run starts.
-from . import batch, measure, packing
+from . import measure, packing
 from .contact import Physics
 from .forces import contact_normal_forces
 from .integrate import converged, make_advance, make_helpers
@@ -269,13 +268,17 @@ def _restored(state, config, idx, physics, dtype):
 
 
 class Progress:
-    """A one-line live progress display on stderr (rewritten in place on a terminal)."""
+    """A one-line live progress display on stderr (rewritten in place on a terminal).
 
-    def __init__(self, stream=None, interval: float = 0.5):
+    The bracketed seconds are wall-clock time since ``started`` (a ``time.perf_counter``
+    value; default: when the display was made); ``jaxcompact run`` passes the start of
+    the command, so the progress and its summary count the same time."""
+
+    def __init__(self, stream=None, interval: float = 0.5, started: float | None = None):
         self.stream = stream or sys.stderr
         self.interval = interval if self.stream.isatty() else 10.0
         self.last = 0.0
-        self.started = time.perf_counter()
+        self.started = time.perf_counter() if started is None else started
 
     def __call__(self, info: dict[str, Any], final: bool = False) -> None:
         now = time.perf_counter()
@@ -291,8 +294,9 @@ class Progress:
         self.stream.flush()
 
 
-class Compaction:
-    """Compiled pieces for one scene shape; ``run`` integrates it to the stop test."""
+class System:
+    """Compiled pieces for one scene shape and its current state; ``batch.Batch`` drives it
+    (``simulation.Compaction.run`` for a single run)."""
 
     def __init__(self, scene: Scene, configuration: dict[str, np.ndarray] | None = None,
                  capacity_multiplier: float = 1.25, neighbor_fns=None, min_capacity: int = 0,
@@ -465,30 +469,6 @@ class Compaction:
     def blown_up(self) -> bool:
         s = self.state
         return not (math.isfinite(float(s.kinetic)) and math.isfinite(float(s.elastic)))
-
-    # --- the run ---------------------------------------------------------------------------
-    def run(self, progress: Callable[..., None] | None = None) -> Result:
-        """Integrate from the current state to the stop rules.  A single run is a batch of
-        width 1: ``batch.Batch`` owns the host loop (stop rules, failures, skin, sampling)
-        for single runs and campaigns alike, so the two cannot drift apart."""
-        results: list[Result] = []
-
-        def shown(running) -> None:
-            member = running.members[0]
-            if member is not None:
-                progress(member.samples[-1])
-
-        batch.Batch([self], 1, results.append, shown if progress is not None else None,
-              capacity_multiplier=self.capacity_multiplier).run()
-        result = results[0]
-        if progress is not None:
-            series = result.series
-            progress({"step": int(series["step"][-1]), "sim_time": float(series["time"][-1]),
-                      "void_ratio": float(series["void_ratio"][-1]),
-                      "Z": float(series["Z"][-1]),
-                      "kinetic": float(series["kinetic_energy"][-1]),
-                      "elastic": float(series["elastic_energy"][-1])}, final=True)
-        return result
 
     def result(self, samples, reason: str, failure: str, wall_time: float) -> Result:
         """The run's record at its current state: scalars, series from ``samples``,

@@ -44,11 +44,60 @@ def test_the_late_import_finder_sees_a_function_level_import(tmp_path):
     assert _late_imports(module) == [(4, ".x"), (5, "json")]
 
 
-@pytest.mark.parametrize("first", ["simulation", "batch"])
-def test_the_engine_modules_import_in_either_order(first):
-    # simulation and batch import each other (a single run is a batch of one).
+def _package_imports(path: Path) -> set[str]:
+    """The package's modules that ``path`` imports (at any level)."""
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.level == 1:
+            if node.module:
+                found.add(node.module.split(".")[0])
+            else:
+                found.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith("jaxcompact."):
+            found.add(node.module.split(".")[1])
+        elif isinstance(node, ast.Import):
+            found.update(a.name.split(".")[1] for a in node.names
+                         if a.name.startswith("jaxcompact."))
+    modules = {p.stem for p in PACKAGE.glob("*.py")}
+    return found & modules - {path.stem}
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Every import cycle, each once, as the path that closes it."""
+    cycles, seen = [], set()
+
+    def walk(node, path):
+        for nxt in sorted(graph.get(node, ())):
+            if nxt in path:
+                cycle = path[path.index(nxt):]
+                key = frozenset(cycle)
+                if key not in seen:
+                    seen.add(key)
+                    cycles.append(cycle + [nxt])
+            else:
+                walk(nxt, path + [nxt])
+
+    for start in sorted(graph):
+        walk(start, [start])
+    return cycles
+
+
+def test_the_package_has_no_import_cycle():
+    graph = {path.stem: _package_imports(path) for path in PACKAGE.glob("*.py")}
+    assert _cycles(graph) == []
+    # The host loop and the single run: simulation -> batch -> system, never back.
+    assert "batch" in graph["simulation"] and "system" in graph["batch"]
+    assert "simulation" not in graph["batch"] and not {"batch", "simulation"} & graph["system"]
+
+
+def test_the_cycle_finder_sees_a_cycle():
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c", "a"]]
+
+
+@pytest.mark.parametrize("first", ["simulation", "batch", "system"])
+def test_the_engine_modules_import_in_any_order(first):
     code = f"import jaxcompact.{first}, jaxcompact.simulation as s, jaxcompact.batch as b\n" \
-           "assert s.batch is b and b.simulation is s and b.Batch and s.Compaction\n"
+           "assert b.system.System is s.System and issubclass(s.Compaction, s.System)\n"
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           timeout=120)
     assert proc.returncode == 0, proc.stderr
