@@ -11,6 +11,7 @@ stored results without a device.
   PDF of f_n/f_c and a histogram for plotting.
 * :func:`coordination` -- Z, Z+ and Z- from the particle-particle normal forces.
 * :func:`regime_times` -- when the particles aggregate against when the walls arrive.
+* :func:`trailing_window` -- mean and spread of a series over a run's last steps.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ __all__ = [
     "force_pdf",
     "coordination",
     "regime_times",
+    "trailing_window",
     "SPHERE_BOX_VOLUME_ABS_ERROR",
     "MIN_TAIL_SAMPLES",
 ]
@@ -612,3 +614,16 @@ def regime_times(time: ArrayLike, Z: ArrayLike, walls: ArrayLike,
     return {"aggregation_time": aggregation, "wall_travel_time": arrival,
             "wall_over_aggregation": arrival / aggregation if aggregation > 0
             else float("nan")}
+
+
+def trailing_window(step: ArrayLike, values: ArrayLike, window: int) -> tuple[float, float]:
+    """Mean and half-range of ``values`` over the samples of the trailing ``window`` steps.
+
+    A run can end on its energy test while its void ratio still wanders (an aggregate that
+    turns between frictionless walls): its last value then depends on the phase at which
+    the test fired, and the window's mean does not."""
+    step = np.asarray(step)
+    values = np.asarray(values, np.float64)
+    inside = step >= step[-1] - window
+    chosen = values[inside]
+    return float(np.mean(chosen)), float(0.5 * (chosen.max() - chosen.min()))

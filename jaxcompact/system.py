@@ -533,6 +533,10 @@ class System:
         scalars["aggregation_time_s"] = regime["aggregation_time"]
         scalars["wall_travel_time_s"] = regime["wall_travel_time"]
         scalars["wall_over_aggregation"] = regime["wall_over_aggregation"]
+        mean, spread = measure.trailing_window(series["step"], series["void_ratio"],
+                                               scene.stationary_window)
+        scalars["void_ratio_window_mean"] = mean
+        scalars["void_ratio_window_spread"] = spread
         contact_table = np.column_stack([
             contacts["i"].astype(np.float64), contacts["j"].astype(np.float64),
             contacts["f_n"] * force_unit, contacts["f_t"] * force_unit,
