@@ -3,12 +3,13 @@ and what each regime does to the findings of SPEC section 7.
 
 Every regime is `sweeps/regime_map.toml` with one lever set (`--set`), in its own file,
 one seed per file.  Two pinned single-threaded processes, one per core, each work through
-a queue of (regime, seed) pieces: seed 1 of every regime first, then seed 2 of the regimes
-that decide (the base, and the two levers at the values the first pass singles out).
+a queue of (regime, seed, slice) pieces (QUEUES): the loosest points of every regime
+first, then the plateau's fall with p, then the dense point and the stiffness pair, seed 1
+before seed 2.
 
     python benchmarks/regime_map.py run --worker 0 &    # one per core
     python benchmarks/regime_map.py run --worker 1 &
-    python benchmarks/regime_map.py run --pieces mass_1e4:2 agitation_p0:2   # more
+    python benchmarks/regime_map.py run --pieces mass_1e4:2:low agitation_p0:2   # more
     python benchmarks/regime_map.py merge                 # data/regime_<name>.h5
     python benchmarks/regime_map.py table [--measure bulk]
 
@@ -52,25 +53,44 @@ def merged(name: str) -> Path:
     return ROOT / "data" / f"regime_{name}.h5"
 
 
-#: the two cores' queues of (regime, seed) pieces, in order.
+#: slices of the sweep file, so that the decisive points of every regime run first
+SLICES = {
+    "low": ["pressure_mpa=0.01"],  # the loosest points: sigma_c = 118 and 400 at p = 0.01
+    "fall": ["sigma_c_mpa=118.0", "pressure_mpa=0.1", "pressure_mpa=1.0"],  # e_max(p)
+    "rest": ["sigma_c_mpa=0.02297", "sigma_c_mpa=3.031"],  # dense point, stiffness pair
+    "all": [],
+}
+
+#: the two cores' queues of (regime, seed, slice) pieces, in order: the loosest points of
+#: every regime first, then the plateau's fall with p, then the dense point and the pair.
 QUEUES = {
-    0: [("base", 1), ("mass_1e4", 1), ("agitation_p0_10", 1), ("mass_1e3", 1),
-        ("mass_1e5", 1)],
-    1: [("agitation_p0", 1), ("base", 2), ("agitation_3p0", 1), ("agitation_p0", 2),
-        ("mass_1e4", 2)],
+    0: [("base", 1, "low"), ("mass_1e5", 1, "low"), ("mass_1e4", 1, "low"),
+        ("agitation_p0_10", 1, "low"), ("base", 1, "fall"), ("mass_1e5", 1, "fall"),
+        ("mass_1e4", 1, "fall"), ("base", 1, "rest"), ("mass_1e5", 1, "rest"),
+        ("mass_1e4", 1, "rest"), ("mass_1e3", 1, "fall"), ("base", 2, "all")],
+    1: [("agitation_3p0", 1, "low"), ("agitation_p0", 1, "low"), ("mass_1e3", 1, "low"),
+        ("agitation_3p0", 1, "fall"), ("agitation_p0", 1, "fall"),
+        ("agitation_p0_10", 1, "fall"), ("agitation_3p0", 1, "rest"),
+        ("agitation_p0", 1, "rest"), ("agitation_p0_10", 1, "rest"), ("mass_1e3", 1, "rest"),
+        ("agitation_3p0", 2, "all")],
 }
 
 
 def run(args) -> int:
     env = dict(os.environ, XLA_FLAGS=SINGLE_THREAD)
     if args.pieces:
-        pieces = [(name, int(seed)) for name, seed in (p.split(":") for p in args.pieces)]
+        pieces = []
+        for text in args.pieces:
+            name, seed, *part = text.split(":")
+            pieces.append((name, int(seed), part[0] if part else "all"))
     else:
         pieces = QUEUES[args.worker]
     cpu = args.worker if args.cpu is None else args.cpu
-    for name, seed in pieces:
+    for name, seed, part in pieces:
         command = ["jaxcompact", "sweep", str(SWEEP), "--out", str(piece(name, seed)),
                    "--only", f"seed={seed}", "--batch", "1"]
+        for item in SLICES[part]:
+            command += ["--only", item]
         for item in REGIMES[name][2]:
             command += ["--set", item]
         if cpu is not None:
@@ -189,8 +209,9 @@ def main(argv=None) -> int:
     which = p_run.add_mutually_exclusive_group(required=True)
     which.add_argument("--worker", type=int, choices=sorted(QUEUES),
                        help="run this core's queue, pinned to it")
-    which.add_argument("--pieces", nargs="+", metavar="REGIME:SEED",
-                       help=f"run these pieces (regimes: {', '.join(REGIMES)})")
+    which.add_argument("--pieces", nargs="+", metavar="REGIME:SEED[:SLICE]",
+                       help=f"run these pieces (regimes: {', '.join(REGIMES)}; slices: "
+                            f"{', '.join(SLICES)})")
     p_run.add_argument("--cpu", type=int, help="pin to this core")
     sub.add_parser("merge", help="fold each regime's seed files into data/regime_<name>.h5")
     p_table = sub.add_parser("table", help="print the map")
