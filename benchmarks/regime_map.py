@@ -12,6 +12,7 @@ before seed 2.
     python benchmarks/regime_map.py run --pieces mass_1e4:2:low agitation_p0:2   # more
     python benchmarks/regime_map.py merge                 # data/regime_<name>.h5
     python benchmarks/regime_map.py table [--measure bulk]
+    python benchmarks/regime_map.py anatomy base agitation_3p0   # the figure
 
 `run` is resumable (each piece is a campaign store): rerun it after a stop.
 """
@@ -40,6 +41,11 @@ REGIMES: dict[str, tuple[str, str, list[str]]] = {
     "mass_1e3": ("m_w/m", "1e3", ["wall_mass_rule=\"ratio\"", "wall_mass_ratio=1e3"]),
     "agitation_3p0": ("p_k", "3 p_0", [f"kinetic_pressure_mpa={3 * P0}"]),
     "mass_1e5": ("m_w/m", "1e5", ["wall_mass_rule=\"ratio\"", "wall_mass_ratio=1e5"]),
+    # finding 6 inside a regime: the wall mass 4x either way (areal rule, 96 -> 384, 24)
+    "agitation_3p0_mass_x4": ("p_k, m_w", "3 p_0, areal x 4",
+                              [f"kinetic_pressure_mpa={3 * P0}", "wall_mass_ratio=384.0"]),
+    "agitation_3p0_mass_div4": ("p_k, m_w", "3 p_0, areal / 4",
+                                [f"kinetic_pressure_mpa={3 * P0}", "wall_mass_ratio=24.0"]),
 }
 
 SINGLE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
@@ -68,11 +74,11 @@ QUEUES = {
         ("agitation_p0_10", 1, "low"), ("base", 1, "fall"), ("mass_1e5", 1, "fall"),
         ("mass_1e4", 1, "fall"), ("base", 1, "rest"), ("mass_1e5", 1, "rest"),
         ("mass_1e4", 1, "rest"), ("mass_1e3", 1, "fall"), ("base", 2, "all")],
-    1: [("agitation_3p0", 1, "low"), ("agitation_p0", 1, "low"), ("mass_1e3", 1, "low"),
-        ("agitation_3p0", 1, "fall"), ("agitation_p0", 1, "fall"),
-        ("agitation_p0_10", 1, "fall"), ("agitation_3p0", 1, "rest"),
-        ("agitation_p0", 1, "rest"), ("agitation_p0_10", 1, "rest"), ("mass_1e3", 1, "rest"),
-        ("agitation_3p0", 2, "all")],
+    1: [("agitation_3p0", 1, "low"), ("agitation_p0", 1, "low"), ("agitation_3p0", 1, "fall"),
+        ("agitation_3p0_mass_x4", 1, "low"), ("agitation_3p0_mass_div4", 1, "low"),
+        ("mass_1e3", 1, "low"), ("agitation_p0", 1, "fall"), ("agitation_3p0", 1, "rest"),
+        ("agitation_p0_10", 1, "fall"), ("agitation_p0", 1, "rest"),
+        ("agitation_p0_10", 1, "rest"), ("mass_1e3", 1, "rest"), ("agitation_3p0", 2, "all")],
 }
 
 
@@ -163,6 +169,25 @@ def _cell(runs, key, fmt="{:.3f}") -> str:
     return text
 
 
+def predicted_ratio(attrs) -> float:
+    """The free-flight estimate of the regime: a wall's time to travel one diameter under
+    p S / m_w (mean over the six faces of the initial box) over the particles' time to
+    cross the mean surface gap, 0.25 d at phi_i = 0.37, at the agitation speed v_k.
+    Reduced units (d = m = k_n = 1), so d and rho drop out."""
+    n, e_i = attrs["n_particles"], attrs["initial_void_ratio"]
+    volume = n * math.pi / 6.0 * (1.0 + e_i)
+    side = (volume / 1.6) ** (1.0 / 3.0)  # the 25 : 25 : 40 box
+    faces = [1.6 * side**2] * 4 + [side**2] * 2
+    m_w = attrs["wall_mass_ratio"]
+    if attrs["wall_mass_rule"] == "areal":
+        m_w *= (n / 17657) ** (2.0 / 3.0)
+    p = attrs["pressure_mpa"] / attrs["sigma_e_mpa"]
+    t_wall = float(np.mean([math.sqrt(2.0 * m_w / (p * s)) for s in faces]))
+    v_k = math.sqrt(attrs["kinetic_pressure_mpa"] / attrs["sigma_e_mpa"]
+                    / (6.0 / math.pi / (1.0 + e_i)))
+    return t_wall / (0.25 / v_k) if v_k > 0 else float("inf")
+
+
 def table(args) -> int:
     e_key = "bulk_void_ratio" if args.measure == "bulk" else "void_ratio"
     print(f"void ratio ({args.measure}); mean of the seeds, ± half their range; "
@@ -177,28 +202,98 @@ def table(args) -> int:
             continue
         cells = [_cell(_at(runs, *pt[1:]), e_key) for pt in POINTS]
         print(f"| {name} | {lever} = {value} | " + " | ".join(cells) + " |")
-        e = {label: _mean(_at(runs, *pt[1:]), e_key) for label, *pt in POINTS}
+        e = {label: _mean(_at(runs, *pt), e_key) for label, *pt in POINTS}
         e_min = e["dense"]
         fall = ((e["plateau 118 @ 0.01"] - e["plateau 118 @ 1"])
                 / (e["plateau 118 @ 0.01"] - e_min))
         de_r = ((e["soft (3.03, 500)"] - e["stiff (3.03, 2e5)"])
                 / (e["plateau 118 @ 0.1"] - e_min))
-        ratio = {label: _mean(_at(runs, *pt[1:]), "wall_over_aggregation")
+        ratio = {label: _mean(_at(runs, *pt), "wall_over_aggregation")
                  for label, *pt in POINTS}
+        low = _at(runs, *POINTS[0][1:])
+        ratio["predicted"] = predicted_ratio(low[0]) if low else float("nan")
         summary.append((name, e["plateau 118 @ 0.01"], e["plateau 400 @ 0.01"], fall, de_r,
                         ratio, len(runs)))
     print()
     print("relative fall = (e(118 @ 0.01) - e(118 @ 1)) / (e(118 @ 0.01) - e_dense); "
           "de_r = (e_soft - e_stiff) / (e(118 @ 0.1) - e_dense); t_w/t_agg: wall "
-          "half-approach time over the time to Z = 3 (above 1: particles aggregate first)")
+          "half-approach time over the time to Z = 3 (above 1: particles aggregate first); "
+          "free-flight estimate: a wall's time to travel 1 d under p S / m_w over the "
+          "particles' time to cross 0.25 d at v_k")
     head = ["regime", "runs", "e 118 @ 0.01", "e 400 @ 0.01", "relative fall", "de_r"]
     head += [f"t_w/t_agg {label}" for label, *_ in POINTS[:4]]
+    head += ["free-flight estimate at p = 0.01"]
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
     for name, e118, e400, fall, de_r, ratio, n in summary:
         cells = [name, str(n), f"{e118:.3f}", f"{e400:.3f}", f"{fall:.2f}", f"{de_r:.2f}"]
         cells += [f"{ratio[label]:.2f}" for label, *_ in POINTS[:4]]
+        cells += [f"{ratio['predicted']:.2f}"]
         print("| " + " | ".join(cells) + " |")
+    return 0
+
+
+def _series(name: str, sigma_c: float, p: float, seed: int = 1):
+    from jaxcompact.store import read_runs
+
+    for path in [merged(name), piece(name, seed)]:
+        if not path.exists():
+            continue
+        for run in read_runs(path).values():
+            a = run["attrs"]
+            if (a["status"] == "done" and a["seed"] == seed and _close(a["sigma_c_mpa"], sigma_c)
+                    and _close(a["pressure_mpa"], p) and _close(a["sigma_e_mpa"], 1e4)):
+                return a, run["series"]
+    return None, None
+
+
+def anatomy(args) -> int:
+    """e, Z, energies, box lengths and wall contacts against time, for the loosest points
+    (sigma_c = 118 and 400 at p = 0.01) in the regimes named."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(13, 8.5), layout="constrained")
+    axes = fig.subplots(2, 3)
+    styles = ["-", "--", ":", "-."]
+    colours = {118.0: "tab:blue", 400.0: "tab:red"}
+    for k, name in enumerate(args.regimes):
+        for sigma_c, colour in colours.items():
+            attrs, series = _series(name, sigma_c, 0.01, args.seed)
+            if series is None:
+                print(f"no run of {name} at sigma_c = {sigma_c}, p = 0.01, seed {args.seed}")
+                continue
+            d = attrs["diameter_m"]
+            t = series["time"] / attrs["sim_time"] * attrs["steps"]  # in steps
+            label = f"{name}, sigma_c = {sigma_c:g}"
+            kw = dict(color=colour, ls=styles[k % len(styles)], lw=1.2, label=label)
+            axes[0, 0].plot(t, series["void_ratio"], **kw)
+            axes[0, 1].plot(t, series["Z"], **kw)
+            ke = series["kinetic_energy"] / (attrs["sigma_c_mpa"] * 1e6 * d**3)
+            axes[0, 2].semilogy(t, ke, **kw)
+            bonded = series["adhesion_energy"] / (attrs["sigma_c_mpa"] * 1e6 * d**3)
+            axes[1, 0].plot(t, bonded, **kw)
+            walls = series["walls"] / d
+            lengths = walls[:, 3:] - walls[:, :3]
+            axes[1, 1].plot(t, lengths[:, 0] / lengths[0, 0], **kw)
+            axes[1, 1].plot(t, lengths[:, 2] / lengths[0, 2], color=colour, lw=0.6,
+                            ls=styles[k % len(styles)])
+            axes[1, 2].plot(t, series["n_wall_contacts"], **kw)
+            regime = attrs["wall_over_aggregation"]
+            print(f"{label}: e = {attrs['void_ratio']:.3f} (window mean "
+                  f"{attrs.get('void_ratio_window_mean', float('nan')):.3f}), "
+                  f"{attrs['steps']} steps ({attrs['stop_reason']}), t_w/t_agg = {regime:.2f}")
+    titles = ["void ratio e", "Z", "kinetic energy / (f_c d)",
+              "adhesion energy f_c sum(overlaps) / (f_c d)",
+              "box length / initial (x thick, z thin)", "wall contacts"]
+    for ax, title in zip(axes.flat, titles, strict=True):
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("step")
+        ax.set_xscale("symlog", linthresh=1000)
+    axes[0, 0].axhline(1.72, color="grey", lw=0.6)
+    axes[0, 0].legend(fontsize=7)
+    out = ROOT / "docs" / "figures" / "regime_anatomy.png"
+    fig.savefig(out, dpi=110)
+    print(f"wrote {out.relative_to(ROOT)}")
     return 0
 
 
@@ -216,8 +311,13 @@ def main(argv=None) -> int:
     sub.add_parser("merge", help="fold each regime's seed files into data/regime_<name>.h5")
     p_table = sub.add_parser("table", help="print the map")
     p_table.add_argument("--measure", choices=("box", "bulk"), default="box")
+    p_anatomy = sub.add_parser("anatomy", help="docs/figures/regime_anatomy.png: the "
+                               "loosest points against time in the regimes named")
+    p_anatomy.add_argument("regimes", nargs="+", choices=list(REGIMES))
+    p_anatomy.add_argument("--seed", type=int, default=1)
     args = parser.parse_args(argv)
-    return {"run": run, "merge": merge, "table": table}[args.command](args)
+    return {"run": run, "merge": merge, "table": table,
+            "anatomy": anatomy}[args.command](args)
 
 
 if __name__ == "__main__":
