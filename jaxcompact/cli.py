@@ -8,9 +8,11 @@ from __future__ import annotations
 
 import argparse
 import math
+import shutil
 import sys
 import textwrap
 import time
+import tomllib
 from pathlib import Path
 
 from .scene import KEYS, InputError, SceneError, key_help, load_scene, parse_value
@@ -20,15 +22,24 @@ from .scene import KEYS, InputError, SceneError, key_help, load_scene, parse_val
 _STARTED = time.perf_counter()
 
 
-def _scene_help() -> str:
+def _columns() -> int:
+    """The terminal's width, as argparse reads it ($COLUMNS, else the terminal), 80 when it
+    is unknown (output piped or redirected)."""
+    return max(40, shutil.get_terminal_size((80, 24)).columns)
+
+
+def _scene_help(columns: int | None = None) -> str:
+    """The scene-key table of the help texts, wrapped to the terminal (less the 2 columns
+    argparse keeps free)."""
+    width = (columns or _columns()) - 2
     indent = " " * 25
-    return "\n".join(textwrap.fill(key_help(key), width=100, initial_indent=f"  {key:<22s} ",
+    return "\n".join(textwrap.fill(key_help(key), width=width, initial_indent=f"  {key:<22s} ",
                                    subsequent_indent=indent) for key in KEYS)
 
 
 def _para(text: str) -> str:
     """Wrapped the way argparse wraps, for the raw-text formatter the key tables need."""
-    return textwrap.fill(text, width=79)
+    return textwrap.fill(text, width=_columns() - 2)
 
 
 SCENE_HELP = _scene_help()
@@ -110,6 +121,20 @@ class _Timer:
         return "profile (wall-clock):\n" + "\n".join(lines)
 
 
+def _check_toml(name: str, what: str = "sweep file") -> None:
+    """A missing or broken TOML file is refused before JAX loads (in a fraction of a
+    second); the full check of its tables and scenes follows."""
+    source = f"{what} {name}"
+    try:
+        tomllib.loads(Path(name).read_text())
+    except FileNotFoundError:
+        raise InputError(source, "does not exist") from None
+    except IsADirectoryError:
+        raise InputError(source, "is a directory, not a TOML file") from None
+    except tomllib.TOMLDecodeError as err:
+        raise InputError(source, f"not valid TOML: {err}") from None
+
+
 def cmd_run(args) -> int:
     from .store import run_id
 
@@ -125,7 +150,8 @@ def cmd_run(args) -> int:
     from .store import save_results
 
     _jax()
-    timer = _Timer(Progress())
+    # The progress line and the summary count one clock, from the start of the command.
+    timer = _Timer(Progress(started=_STARTED))
     timer.mark("import")
     compaction = Compaction(scene)
     timer.mark("setup")
@@ -137,18 +163,22 @@ def cmd_run(args) -> int:
     s = result.scalars
     print(f"status      {s['status']}{'  (' + s['failure'] + ')' if s['failure'] else ''}")
     print(f"converged   {s['converged']} ({s['stop_reason']})  after {s['steps']} steps "
-          f"({s['sim_time']:.4g} s simulated, {s['wall_time_s']:.1f} s wall)")
+          f"({s['sim_time']:.4g} s simulated)")
     print(f"void ratio  {s['void_ratio']:.5f}   packing fraction {s['packing_fraction']:.5f}")
     print(f"Z = {s['Z']:.4f}   Z+ = {s['Z_plus']:.4f}   Z- = {s['Z_minus']:.4f}   "
           f"wall contacts {s['n_wall_contacts']}")
     print(f"beta+ = {s['beta_plus']:.4g}   beta- = {s['beta_minus']:.4g}")
     print(f"written     {out}")
+    print(f"wall clock  {time.perf_counter() - _STARTED:.1f} s since the command started "
+          "(imports, set-up, steps, measures, writing)")
     if args.profile:
         print(timer.report(steps0))
     return 0 if s["status"] == "done" else 1
 
 
 def cmd_sweep(args) -> int:
+    _check_toml(args.sweep)  # before JAX loads, as the scene checks below cannot be
+    _out_file(args.out, "campaign.h5")
     from .sweep import describe, load_sweep, select
 
     campaign = select(load_sweep(args.sweep, _overrides(args.set)), _pairs(args.only, "--only"))
@@ -240,7 +270,9 @@ def cmd_sensitivity(args) -> int:
     return 0
 
 
-#: show's default table: (header, attribute, width, format); it fits 100 columns.
+#: show's default table: (header, attribute, width, format).  Each column is as wide as
+#: its widest cell; where the table would not fit the terminal (80 columns when unknown),
+#: the columns of SHOW_OPTIONAL go, in that order, and the footer says so.
 SHOW_COLUMNS = [("sigma_c", "sigma_c_mpa", 8, "{:.4g}"), ("p", "pressure_mpa", 6, "{:.3g}"),
                 ("sigma_e", "sigma_e_mpa", 9, "{:.4g}"), ("N", "n_particles", 6, "{}"),
                 ("status", "status", 6, "{}"), ("conv", "converged", 4, "{}"),
@@ -251,6 +283,13 @@ SHOW_COLUMNS = [("sigma_c", "sigma_c_mpa", 8, "{:.4g}"), ("p", "pressure_mpa", 6
 WIDE_COLUMNS = ["sigma_c_mpa", "pressure_mpa", "sigma_e_mpa", "n_particles", "seed", "status",
                 "converged", "stop_reason", "steps", "void_ratio", "Z", "Z_plus", "Z_minus",
                 "beta_plus", "beta_minus"]
+SHOW_OPTIONAL = ("Z-", "Z+", "conv", "steps")
+#: Short headers for scene keys that vary across a file (the families' keys).
+SHOW_SHORT = {"wall_mass_ratio": "m_w/m", "initial_void_ratio": "e_i", "restitution": "eps_n",
+              "kinetic_pressure_mpa": "p_k", "initial_speed_m_s": "v_k",
+              "wall_mass_rule": "m_w_rule", "wall_adhesion": "w_adh", "wall_friction": "mu_w",
+              "pair_damping_mass": "damp_m", "damping_velocity": "damp_v",
+              "normal_clamp": "clamp", "n_particles": "N"}
 
 
 def _cell(value, width: int, fmt: str = "{:.5g}") -> str:
@@ -290,7 +329,7 @@ def cmd_show(args) -> int:
     shown = {c[1] for c in columns}
     varying = [k for k in KEYS if k not in shown and len(
         {repr(run["attrs"].get(k)) for run in runs.values()}) > 1]
-    columns[3:3] = [(k, k, max(len(k), 7), "{:.4g}") for k in varying]
+    columns[3:3] = [(SHOW_SHORT.get(k, k), k, 1, "{:.4g}") for k in varying]
 
     def order(item):
         attrs = item[1]["attrs"]
@@ -300,22 +339,41 @@ def cmd_show(args) -> int:
                      (1, 0, str(v)) for k in keys) + (item[0],)
 
     rows = [(rid, run["attrs"]) for rid, run in sorted(runs.items(), key=order)]
-    print("run_id           " + " ".join(f"{h:>{w}s}" for h, _, w, _ in columns))
+    dropped = []
+    if not args.wide:
+        # Each column as wide as its widest cell; then fit the terminal.
+        columns = [(h, a, max([len(h)] + [len(_cell(attrs.get(a, ""), 0, f).strip())
+                                          for _, attrs in rows]), f)
+                   for h, a, _, f in columns]
+        rid_width = max([6] + [len(rid) for rid, _ in rows])
+        for name in SHOW_OPTIONAL:
+            if rid_width + sum(w + 1 for _, _, w, _ in columns) <= _columns():
+                break
+            dropped += [h for h, _, _, _ in columns if h == name]
+            columns = [c for c in columns if c[0] != name]
+    rid_width = max([16 if args.wide else 6] + [len(rid) for rid, _ in rows])
+    print(f"{'run_id':<{rid_width}s} " + " ".join(f"{h:>{w}s}" for h, _, w, _ in columns))
     for rid, attrs in rows:
-        print(f"{rid:<16s} " + " ".join(_cell(attrs.get(a, ""), w, f) for _, a, w, f in columns))
+        print(f"{rid:<{rid_width}s} "
+              + " ".join(_cell(attrs.get(a, ""), w, f) for _, a, w, f in columns))
     statuses = [attrs.get("status") for _, attrs in rows]
     converged = sum(bool(attrs.get("converged")) for _, attrs in rows)
     print(f"{len(runs)} runs: {statuses.count('done')} done ({converged} converged), "
           f"{statuses.count('failed')} failed")
     if not args.wide and rows:
-        print(("" if len(sizes) > 1 else f"N = {sizes[0]}; ") + "sigma_c, p, sigma_e in MPa; "
-              "e: void ratio; conv: converged")
-        print("--wide adds seed, stop_reason and the tail exponents beta+ and beta-")
+        short = [f"{SHOW_SHORT[k]}: {k}" for k in varying if k in SHOW_SHORT and k != "n_particles"]
+        notes = [("" if len(sizes) > 1 else f"N = {sizes[0]}; ") + "sigma_c, p, sigma_e in MPa; "
+                 "e: void ratio; conv: converged" + "".join(f"; {s}" for s in short) + "."]
+        if dropped:
+            notes.append(f"Not shown, to fit {_columns()} columns: {', '.join(dropped)}.")
+        notes.append("--wide adds seed, stop_reason and the tail exponents beta+ and beta-.")
+        print(textwrap.fill(" ".join(notes), width=_columns()))
     return 0
 
 
-def _analyse(args):
-    from .scaling import analyse
+def _read_campaigns(args) -> dict:
+    """The options checked and the runs read, before JAX loads: a bad option or a missing
+    or broken file is refused in a fraction of a second."""
     from .store import read_runs
 
     if args.bootstrap < 20:
@@ -338,9 +396,17 @@ def _analyse(args):
               "is used", file=sys.stderr)
     if not runs:
         raise ValueError(f"{', '.join(args.file)} hold(s) no runs")
-    return runs, analyse(runs, p_ref_mpa=args.p_ref, include_unconverged=args.include_unconverged,
-                         bootstrap=args.bootstrap, level=args.level, measure=args.measure,
-                         gamma=args.gamma)
+    return runs
+
+
+def _analyse(args, runs: dict):
+    print(f"fitting the joint model to {len(runs)} runs ({args.bootstrap} bootstrap "
+          "resamples) ...", file=sys.stderr, flush=True)
+    from .scaling import analyse
+
+    return analyse(runs, p_ref_mpa=args.p_ref, include_unconverged=args.include_unconverged,
+                   bootstrap=args.bootstrap, level=args.level, measure=args.measure,
+                   gamma=args.gamma)
 
 
 def _finite(value):
@@ -383,7 +449,9 @@ def _fit_summary(analysis) -> list[str]:
 def cmd_fit(args) -> int:
     import json
 
-    _, analysis = _analyse(args)
+    if args.json and not Path(args.json).parent.is_dir():
+        raise InputError("--json", f"directory {Path(args.json).parent} does not exist")
+    analysis = _analyse(args, _read_campaigns(args))
     out = _finite(analysis.to_json())
     level = f"{100 * analysis.settings['level']:g} %"
     for line in _fit_summary(analysis):
@@ -399,11 +467,16 @@ def cmd_fit(args) -> int:
             print(f"collapse exponent of {name:<3s} {_ci(entry)}  ({entry['n_points']} runs"
                   f"{extra})")
     if (e := out["e_min"]) is not None:
-        print(f"e_min       {_ci(e)}  (pinned by {e['n']} runs with fitted e_r < "
-              f"{analysis.settings['plateau_e_r']:g})")
+        if e["determined"]:
+            print(f"e_min       {_ci(e)}  (pinned by {e['n']} runs with fitted e_r < "
+                  f"{analysis.settings['plateau_e_r']:g})")
+        else:
+            print(f"e_min       not determined by the data: {e['not_determined']}")
     if (law := out["e_max_law"]) is not None:
         print(f"e_max law   p_ref = {law['p_ref_mpa']:g} MPa   delta_e = {_ci(law['delta_e'])}"
               f"   C = {_ci(law['C'])}")
+        if not law["determined"]:
+            print(f"e_max       not determined by the data: {law['not_determined']}")
     if (m := out["master_curve"]) is not None:
         print(f"master curve, joint fit in e ({m['n_points']} runs, rms residual in e = "
               f"{m['rms_e']:.4f}, R^2 in e = {m['r2_e']:.3f}, {level} bootstrap CIs; "
@@ -433,17 +506,31 @@ def cmd_fit(args) -> int:
 
 
 def cmd_figures(args) -> int:
-    from .figures import make_figures
-
     formats = tuple(f.strip() for f in args.formats.split(",") if f.strip())
     for fmt in formats:
         if fmt not in ("png", "pdf", "svg"):
             raise InputError("--formats", f"png, pdf or svg, got {fmt!r}")
-    runs, analysis = _analyse(args)
-    files, notices = make_figures(runs, analysis, args.out, formats)
+    if Path(args.out).exists() and not Path(args.out).is_dir():
+        raise InputError("--out", f"{args.out} is a file; give a folder")
+    started = time.perf_counter()
+    runs = _read_campaigns(args)
+    analysis = _analyse(args, runs)
+    from .figures import make_figures
+
+    tty = sys.stderr.isatty()
+
+    def shown(i, n, stem):
+        line = (f"drawing figure {i + 1:>2d} of {n}: {stem:<28s} "
+                f"[{time.perf_counter() - started:.0f} s]")
+        print(("\r" if tty else "") + line, end="" if tty and i + 1 < n else "\n",
+              file=sys.stderr, flush=True)
+
+    files, notices = make_figures(runs, analysis, args.out, formats, progress=shown)
+    if tty:
+        print(file=sys.stderr)
     for notice in notices:
         print(f"notice: {notice}", file=sys.stderr)
-    print(f"{len(files)} files written in {args.out}")
+    print(f"{len(files)} files written in {args.out} ({time.perf_counter() - started:.0f} s)")
     return 0
 
 
@@ -464,11 +551,13 @@ def _add_set(parser: argparse.ArgumentParser, text: str) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    scene_help = _scene_help()
     parser = argparse.ArgumentParser(
         prog="jaxcompact",
-        description="Dynamic compaction of cohesive granular materials (DEM on JAX).",
+        description=_para("Dynamic compaction of cohesive granular materials (DEM on JAX)."),
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog="Scene keys (TOML, physical units; top level or under [scene]):\n" + SCENE_HELP,
+        epilog=_para("Scene keys (TOML, physical units; top level or under [scene]):") + "\n"
+        + scene_help,
     )
     sub = parser.add_subparsers(dest="command", required=True)
     run = sub.add_parser(
@@ -477,7 +566,7 @@ def build_parser() -> argparse.ArgumentParser:
         description=_para("Run one compaction described by a scene file (live progress on "
                           "stderr, a summary on stdout). Exit code 0: done; 1: the run failed "
                           "(written with status 'failed'); 2: bad input (nothing written)."),
-        epilog="Scene keys:\n" + SCENE_HELP)
+        epilog="Scene keys:\n" + scene_help)
     run.add_argument("scene", help="scene TOML file")
     run.add_argument("--out", required=True, help="HDF5 file to write (replaced atomically)")
     run.add_argument("--profile", action="store_true",
@@ -500,7 +589,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=_para("Sweep file: a [scene] table of base keys, a [grid] table of lists "
                      "(their Cartesian product; 'replicas = k' repeats each point with k "
                      "seeds) and optional [[point]] tables.") + "\n\nScene keys:\n"
-        + SCENE_HELP)
+        + scene_help)
     sweep.add_argument("sweep", help="sweep TOML file")
     sweep.add_argument("--out", required=True, help="campaign HDF5 file (created or resumed)")
     sweep.add_argument("--batch", type=int, default=16,
@@ -544,7 +633,7 @@ def build_parser() -> argparse.ArgumentParser:
                           "than the named parameter are held fixed, so the result equals the "
                           "central difference of two 'jaxcompact run's with max_steps = STEPS "
                           "and stop_ratio = 0. Exit code 2: bad input."),
-        epilog="Scene keys:\n" + SCENE_HELP)
+        epilog="Scene keys:\n" + scene_help)
     sens.add_argument("scene", help="scene TOML file")
     sens.add_argument("--wrt", action="append", default=[],
                       help="sigma_e (default), sigma_c or pressure; may repeat")

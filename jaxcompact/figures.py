@@ -246,8 +246,11 @@ def _scatter_figure(ctx, panels, select, colour, marker, title, overlay):
     if sum(_scatter(ax, ctx, sel, x, y, colour, marker, colours, markers)
            for ax, (x, y) in zip(axes, panels, strict=False)) == 0:
         ys = ", ".join(dict.fromkeys(y for _, y in panels))
-        law = getattr(ctx.an, "e_max_fit", None) or not {"e_r", "s", "phi_r"} & set(ys.split(", "))
-        why = "" if law else " (no e_max law)"
+        relative = {"e_r", "s", "phi_r"} & set(ys.split(", "))
+        law = getattr(ctx.an, "e_max_fit", None) or not relative
+        unpinned = getattr(ctx.an, "undetermined", {}) if relative else {}
+        why = ("" if law else " (no e_max law)") + (
+            f" ({' and '.join(unpinned)} not determined by the data)" if unpinned else "")
         raise _Skip(f"no run has a drawable {ys}{why}")
     if overlay is not None:
         overlay(ctx, axes)
@@ -447,7 +450,9 @@ def fig_e_max_vs_p(ctx):
             r"$e_{\max} = e_{\min} + \Delta e/[1 + C\,\Delta e\,\ln(p/p_\Delta)]$" "\n"
             rf"$\Delta e$ = {law.delta_e:.3g}, $C$ = {law.C:.3g}, "
             rf"$p_\Delta = {_g(law.p_ref_mpa)}$ MPa"))
-        ax.axhline(law.e_min, color=GREY, ls="--", lw=1, label=rf"$e_{{\min}}$ = {law.e_min:.3g}")
+        if "e_min" not in getattr(ctx.an, "undetermined", {}):
+            ax.axhline(law.e_min, color=GREY, ls="--", lw=1,
+                       label=rf"$e_{{\min}}$ = {law.e_min:.3g}")
     else:
         ctx.notes.append("e_max_vs_p: drawn without the e_max law (no fit)")
     _style_axes(ax, LABELS["pressure"], r"loosest void ratio $e_{\max}$", logx=True)
@@ -571,8 +576,10 @@ FIGURES = [  # (file stem, drawing function)
 ]
 
 
-def make_figures(runs, analysis, out_dir, formats=("png", "pdf")) -> tuple[list[Path], list[str]]:
+def make_figures(runs, analysis, out_dir, formats=("png", "pdf"),
+                 progress=None) -> tuple[list[Path], list[str]]:
     """Draw every figure the data allow into out_dir/<stem>.<fmt> (out_dir is created).
+    ``progress(i, n, stem)``, if given, is called before each of the n figure kinds.
 
     runs: as from ``store.read_runs``; analysis: as from ``scaling.analyse`` (its ``table`` is
     needed; e_max_points, e_max_fit, master may be None).  Returns (files written, notices):
@@ -585,7 +592,9 @@ def make_figures(runs, analysis, out_dir, formats=("png", "pdf")) -> tuple[list[
         ctx = _Ctx(runs, analysis)
     except _Skip as why:
         return files, [f"{stem}: skipped, {why}" for stem, _ in FIGURES]
-    for stem, draw in FIGURES:
+    for i, (stem, draw) in enumerate(FIGURES):
+        if progress is not None:
+            progress(i, len(FIGURES), stem)
         try:
             with np.errstate(all="ignore"):
                 _pad_edges(fig := draw(ctx))

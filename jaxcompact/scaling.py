@@ -650,6 +650,10 @@ class Analysis:
     settings: dict[str, Any]
     z_fits: dict[str, ZFit | None] = dataclasses.field(default_factory=dict)
     outliers: list[dict[str, Any]] = dataclasses.field(default_factory=list)
+    #: "e_min" and/or "e_max" -> why the fit left it outside its physical range: such a
+    #: value is not determined by the data, and e_r, phi_r and s (relative to it) are left
+    #: undefined.
+    undetermined: dict[str, str] = dataclasses.field(default_factory=dict)
 
     def flag_counts(self) -> dict[str, int]:
         counts: dict[str, int] = {}
@@ -665,6 +669,9 @@ class Analysis:
             law = {k: {"value": getattr(self.e_max_fit, k), "ci_low": self.e_max_ci[k][0],
                        "ci_high": self.e_max_ci[k][1]} for k in ("delta_e", "C")}
             law["p_ref_mpa"] = self.e_max_fit.p_ref_mpa
+            law["determined"] = "e_max" not in self.undetermined
+            if not law["determined"]:
+                law["not_determined"] = self.undetermined["e_max"]
             law["points"] = {k: [float(v) for v in vals]
                              for k, vals in self.e_max_points.items()}
         gamma = None
@@ -678,7 +685,14 @@ class Analysis:
         for key in ("Z_plus", "Z_minus"):
             z = self.z_fits.get(key)
             out[f"collapse_exponent_{key}"] = None if z is None else z.to_json()
-        out.update({"e_min": self.e_min, "e_max_law": law,
+        e_min = self.e_min
+        if e_min is not None:
+            e_min = {**e_min, "determined": "e_min" not in self.undetermined}
+            if not e_min["determined"]:
+                # The fitted number is kept apart, so that no one reads it as a void ratio.
+                e_min.update({"fitted": e_min["value"], "value": None,
+                              "not_determined": self.undetermined["e_min"]})
+        out.update({"e_min": e_min, "e_max_law": law,
                     "master_curve": None if self.master is None else self.master.to_json(),
                     "outliers": self.outliers, "outlier_rule": OUTLIER_RULE,
                     "collapse": self.collapse, "notes": self.notes})
@@ -728,6 +742,7 @@ def analyse(runs: dict, p_ref_mpa: float = 0.01, include_unconverged: bool = Fal
     rows = base & np.isfinite(t["void_ratio"])
     idx = np.flatnonzero(rows)
     master, outliers, e_min, points, law, law_ci = None, [], None, None, None, {}
+    undetermined: dict[str, str] = {}
     for key in ("e_r", "s", "phi_r", "x", "e_fit", "residual_z"):
         t[key] = np.full(n, math.nan)
     if len(idx) >= 12:
@@ -761,16 +776,25 @@ def analyse(runs: dict, p_ref_mpa: float = 0.01, include_unconverged: bool = Fal
     else:
         notes.append(f"joint model: {len(idx)} usable main-family runs; 12 or more are needed")
     if law is not None:
+        ci = tuple(master.ci["e_min"])
+        undetermined = unphysical_plateaus(law, t["pressure"][rows],
+                                           t["initial_void_ratio"][rows],
+                                           ci if np.all(np.isfinite(ci)) else None)
+        for name, why in undetermined.items():
+            notes.append(f"{name}: not determined by the data ({why}); e_r, phi_r and s, "
+                         "which are relative to it, are left undefined")
         e_max = law.e_max(t["pressure"])
-        t["e_r"] = (t["void_ratio"] - law.e_min) / (e_max - law.e_min)
         t["x"] = collapse_variable(t["sigma_c"], t["pressure"], t["sigma_e"], master.gamma)
         t["e_fit"] = law.e_min + (e_max - law.e_min) * master.e_r(
             t["sigma_c"], t["pressure"], t["sigma_e"])
+    if law is not None and not undetermined:
+        t["e_r"] = (t["void_ratio"] - law.e_min) / (e_max - law.e_min)
         phi_lo, phi_hi = 1.0 / (1.0 + e_max), 1.0 / (1.0 + law.e_min)
         t["phi_r"] = (t["packing_fraction"] - phi_lo) / (phi_hi - phi_lo)
         with np.errstate(divide="ignore", invalid="ignore"):
             t["s"] = np.where((t["e_r"] > 0) & (t["e_r"] < 1), (1 - t["e_r"]) / t["e_r"],
                               math.nan)
+    if law is not None:
         e_min, points = _plateau_summaries(t, rows & ~np.isin(np.arange(n), idx[out]), master,
                                            law, level)
     t["flags"] = np.asarray([",".join(f) for f in flags], dtype=object)
@@ -783,7 +807,38 @@ def analyse(runs: dict, p_ref_mpa: float = 0.01, include_unconverged: bool = Fal
                 "collapse_neighbours": COLLAPSE_NEIGHBOURS, "level": level,
                 "bootstrap": bootstrap}
     return Analysis(t, e_min, points, law, law_ci, master, _collapses(t, notes), notes,
-                    settings, z_fits, outliers)
+                    settings, z_fits, outliers, undetermined)
+
+
+def unphysical_plateaus(law: EmaxFit, pressures, initial_void_ratios,
+                        e_min_ci: tuple[float, float] | None = None) -> dict[str, str]:
+    """Which plateaus of the fitted law lie outside their physical range, and why.
+
+    A void ratio is positive, and the loosest state cannot lie below the densest: e_min
+    must lie in (0, e_max(p)) at every fitted pressure, and e_max(p) in (max(e_min, 0),
+    e_i] (the compaction starts at the initial void ratio e_i, the largest of the runs').
+    A fit that puts either outside does so because the runs do not reach that plateau
+    (e.g. no run dense enough to pin e_min): the value is then not determined by the
+    data, only extrapolated by the model's form.  So is an e_min whose bootstrap interval
+    ``e_min_ci`` reaches outside (0, e_max): the runs allow an unphysical value.  A
+    non-finite interval bound (too few resamples) is not held against it."""
+    e_max = law.e_max(np.unique(np.asarray(pressures, np.float64)))
+    top = float(np.nanmax(initial_void_ratios)) if np.size(initial_void_ratios) else math.inf
+    out = {}
+    lowest = float(np.min(e_max)) if np.all(np.isfinite(e_max)) else math.nan
+    if not (law.e_min > 0 and law.e_min < lowest):
+        out["e_min"] = (f"the fit puts it at {law.e_min:.4g}, outside (0, e_max) = (0, "
+                        f"{lowest:.4g}): no run is dense enough to pin it")
+    elif e_min_ci is not None and not (e_min_ci[0] > 0 and e_min_ci[1] < lowest):
+        out["e_min"] = (f"its interval [{e_min_ci[0]:.4g}, {e_min_ci[1]:.4g}] reaches "
+                        f"outside (0, e_max) = (0, {lowest:.4g}): the runs allow an "
+                        "unphysical value")
+    if not (np.all(np.isfinite(e_max)) and np.all(e_max > max(law.e_min, 0.0))
+            and np.all(e_max <= top)):
+        out["e_max"] = (f"the fit puts e_max(p) at {np.min(e_max):.4g} to "
+                        f"{np.max(e_max):.4g} over the fitted pressures, outside "
+                        f"(max(e_min, 0), e_i = {top:.4g}]")
+    return out
 
 
 def _plateau_summaries(t, rows, master: MasterFit, law: EmaxFit, level: float):

@@ -280,7 +280,7 @@ def _run_local(groups, batch, keep, progress, deadline, log) -> None:
 
         runner = Batch(group, batch, keep, on_chunk)
         log(f"batch of {runner.width} for {len(group)} runs: N = {first.n_particles}, "
-            f"{first.dtype}, {runner.physics}")
+            f"{first.dtype}; {physics_words(runner.physics)}")
         runner.run()
         log(f"  compiled the batched step {sum(TRACES.values()) - before} time(s) for this "
             f"group (one per neighbour-list width; {runner.capacity} slots at the end)")
@@ -340,6 +340,28 @@ def _run_dask(groups, batch, keep, progress, scheduler, workers, task_size, dead
                 for other in futures:
                     other.cancel()
                 break
+
+
+def physics_words(physics) -> str:
+    """A batch's physics switches (contact.Physics) in words, for the sweep's log."""
+    parts = ["friction" if physics.friction else "frictionless pairs"]
+    if physics.adhesion:
+        parts.append("adhesion" + (" (walls too)" if physics.wall_adhesion else
+                                   " (not at the walls)"))
+    else:
+        parts.append("no adhesion")
+    if physics.damping:
+        parts.append("damping at the " + ("predicted end-of-step" if physics.predicted_damping
+                                          else "half-step") + " velocity"
+                     + (", normal force clamped at zero" if getattr(physics, "clamp", False)
+                        else ""))
+    else:
+        parts.append("no damping")
+    parts.append("pressure-driven walls" if physics.moving_walls else "fixed walls")
+    parts.append("wall friction" if physics.wall_friction else "frictionless walls")
+    if physics.pair_float32:
+        parts.append("pair law in float32 (mixed precision)")
+    return ", ".join(parts)
 
 
 def describe(campaign: Campaign) -> str:

@@ -245,3 +245,29 @@ def test_the_damping_collapse_leaves_out_runs_stopped_by_the_cap():
     assert scaling.analyse(with_stalled, bootstrap=20).collapse[key] == base[key]
     kept = scaling.analyse(with_stalled, bootstrap=20, include_unconverged=True).collapse
     assert kept[key]["n"] == base[key]["n"] + 1
+
+
+def test_an_e_min_the_runs_do_not_pin_is_flagged_not_reported(tmp_path, capsys):
+    # A campaign whose runs all stay loose (e > 0.5, e_r near its top): the joint model's
+    # e_min is an extrapolation of the curve's form, here below zero, a negative void ratio.
+    truth = dict(campaigns.TRUTHS["a"], e_min=-3.0, delta_e=4.3, C=0.0)
+    runs = campaigns.runs_for(truth, np.random.default_rng(3), sigma_c=campaigns.SIGMA_C[7:])
+    runs = {k: r for k, r in runs.items() if r["attrs"]["void_ratio"] > 0.5}
+    fit = _fit_json(tmp_path, runs, "--bootstrap", "20")
+    printed = capsys.readouterr().out
+    e_min = fit["e_min"]
+    assert e_min["determined"] is False and e_min["value"] is None
+    assert e_min["fitted"] < 0 and "outside (0, e_max)" in e_min["not_determined"]
+    assert "e_min       not determined by the data: the fit puts it at" in printed
+    assert any(n.startswith("e_min: not determined by the data") for n in fit["notes"])
+
+
+def test_physical_plateaus_pass_and_unphysical_ones_are_named():
+    good = scaling.EmaxFit(0.42, 0.06, 0.01, 0.84, 0.0)  # the shipped CPU campaign's law
+    pressures, e_i = campaigns.PRESSURE, np.full(5, 1.72)
+    assert scaling.unphysical_plateaus(good, pressures, e_i, (0.82, 0.85)) == {}
+    assert set(scaling.unphysical_plateaus(good, pressures, e_i, (-0.1, 0.85))) == {"e_min"}
+    negative = scaling.EmaxFit(5.5, 0.0, 0.01, -4.265, 0.0)
+    assert "-4.265" in scaling.unphysical_plateaus(negative, pressures, e_i)["e_min"]
+    loose = scaling.EmaxFit(1.5, 0.0, 0.01, 0.84, 0.0)  # e_max = 2.34 > e_i
+    assert set(scaling.unphysical_plateaus(loose, pressures, e_i)) == {"e_max"}
