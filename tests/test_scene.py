@@ -220,11 +220,11 @@ def test_help_is_wrapped_and_shows_readable_defaults(command, capsys, monkeypatc
 
 
 def _readme_key_rows():
-    """(names, separator, default cell) of each row of the README's scene-key table."""
+    """(names, separator, default cell) of each row of the scene-key table (docs/scenes.md,
+    which the README links to)."""
     from pathlib import Path
 
-    text = (Path(__file__).parents[1] / "README.md").read_text()
-    section = text.split("## Scene keys", 1)[1].split("\n## ", 1)[0]
+    section = (Path(__file__).parents[1] / "docs" / "scenes.md").read_text()
     rows = []
     for line in section.splitlines():
         if not line.startswith("| `"):
@@ -255,7 +255,7 @@ def test_readme_key_table_agrees_with_the_scene_keys():
 
     rows = _readme_key_rows()
     listed = [name for names, _, _ in rows for name in names]
-    assert sorted(listed) == sorted(KEYS), "README table and KEYS list different keys"
+    assert sorted(listed) == sorted(KEYS), "docs/scenes.md and KEYS list different keys"
     assert len(listed) == len(set(listed)), "a key is listed twice"
     checked = 0
     for names, separator, cell in rows:
