@@ -24,7 +24,7 @@ was not run, that point's two extrapolations from the smaller sizes (printed as 
 
 also predicts the cost of a campaign's main slice (p = 0.1 MPa, all sigma_c x sigma_e) at
 each size: the N = 500 runs' steps grown by the series' median step growth to that size,
-and hours at the per-core rates given (measured rates: README, Performance).
+and hours at the per-core rates given (measured rates: docs/performance.md).
 
 The extrapolation fits de (and de_r) over the sizes by least squares in two forms that
 three sizes cannot tell apart well: linear in the box side L ~ N^(1/3) (growth without
