@@ -11,7 +11,7 @@ before seed 2.
     python benchmarks/regime_map.py run --worker 1 &
     python benchmarks/regime_map.py run --pieces mass_1e4:2:low agitation_p0:2   # more
     python benchmarks/regime_map.py merge                 # data/regime_<name>.h5
-    python benchmarks/regime_map.py table [--measure bulk]
+    python benchmarks/regime_map.py table [--measure bulk|window]
     python benchmarks/regime_map.py anatomy base agitation_3p0   # the figure
 
 `run` is resumable (each piece is a campaign store): rerun it after a stop.
@@ -142,7 +142,17 @@ def _runs(name: str):
     files = [path] if path.exists() else sorted(ROOT.glob(f"data/regime_{name}_s*.h5"))
     runs = []
     for f in files:
-        runs += [r["attrs"] for r in read_runs(f).values() if r["attrs"]["status"] == "done"]
+        for r in read_runs(f).values():
+            attrs = r["attrs"]
+            if attrs["status"] != "done":
+                continue
+            if "void_ratio_window_mean" not in attrs:  # runs stored before the attribute
+                from jaxcompact.measure import trailing_window
+
+                attrs["void_ratio_window_mean"], attrs["void_ratio_window_spread"] = \
+                    trailing_window(r["series"]["step"], r["series"]["void_ratio"],
+                                    int(attrs["stationary_window"]))
+            runs.append(attrs)
     return runs
 
 
@@ -189,7 +199,8 @@ def predicted_ratio(attrs) -> float:
 
 
 def table(args) -> int:
-    e_key = "bulk_void_ratio" if args.measure == "bulk" else "void_ratio"
+    e_key = {"box": "void_ratio", "bulk": "bulk_void_ratio",
+             "window": "void_ratio_window_mean"}[args.measure]
     print(f"void ratio ({args.measure}); mean of the seeds, ± half their range; "
           "'cap': runs stopped by max_steps")
     header = ["regime", "lever"] + [label for label, *_ in POINTS]
@@ -310,7 +321,9 @@ def main(argv=None) -> int:
     p_run.add_argument("--cpu", type=int, help="pin to this core")
     sub.add_parser("merge", help="fold each regime's seed files into data/regime_<name>.h5")
     p_table = sub.add_parser("table", help="print the map")
-    p_table.add_argument("--measure", choices=("box", "bulk"), default="box")
+    p_table.add_argument("--measure", choices=("box", "bulk", "window"), default="box",
+                         help="e of the box at the end, of the interior, or the box's mean "
+                              "over the last stationary window")
     p_anatomy = sub.add_parser("anatomy", help="docs/figures/regime_anatomy.png: the "
                                "loosest points against time in the regimes named")
     p_anatomy.add_argument("regimes", nargs="+", choices=list(REGIMES))
