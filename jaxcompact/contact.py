@@ -36,6 +36,8 @@ class Physics(NamedTuple):
     predicted_damping: bool = True  # damping at predicted end-of-step velocities
     pair_float32: bool = False  # dtype "mixed": the pair law in float32 after the overlap
     clamp: bool = False  # f_n = max(f_e + f_v, 0) - f_c: the damping never pulls
+    resolved: bool = False  # contact_timing "resolved": onset and release inside the step
+    implicit_damping: bool = False  # damping_velocity "implicit": the contact's own rate
 
     @property
     def rotation(self) -> bool:
@@ -52,10 +54,12 @@ class Physics(NamedTuple):
             damping=scene.alpha_n > 0,
             moving_walls=scene.walls == "pressure",
             wall_friction=scene.wall_friction > 0,
-            predicted_damping=scene.damping_velocity == "predicted",
+            predicted_damping=scene.damping_velocity in ("predicted", "implicit"),
             pair_float32=scene.dtype == "mixed",
             # Without damping f_e >= 0 already: the clamp is absent from the program.
             clamp=scene.normal_clamp and scene.alpha_n > 0,
+            resolved=scene.contact_timing == "resolved",
+            implicit_damping=scene.damping_velocity == "implicit" and scene.alpha_n > 0,
         )
 
     def history_dtype(self, state_dtype):
@@ -123,6 +127,9 @@ def contact_law(
     damping: bool,
     gap_rate=None,
     clamp: bool = False,
+    resolved: bool = False,
+    implicit: bool = False,
+    kappa=1.0,
 ):
     """Forces of a batch of contacts.
 
@@ -140,6 +147,12 @@ def contact_law(
       clamp: the elastic plus viscous force is set to zero where negative, before the
         adhesion: f_n = max(f_e + f_v, 0) - f_c (the reference code's law, in which the
         damping never pulls; only the adhesion does).
+      resolved: contact onset and release resolved inside the step (scene key
+        ``contact_timing = "resolved"``, see :func:`timed_contact_law`).
+      implicit: the damping at the contact's own end-of-step rate, solved implicitly
+        (``damping_velocity = "implicit"``; needs ``gap_rate``, see
+        :func:`timed_contact_law`).
+      kappa: 1/m_i + 1/m_j of the contact's two bodies (``implicit`` only).
 
     Returns:
       f_n (...): normal force, positive = repulsive (0 out of contact);
@@ -150,6 +163,11 @@ def contact_law(
     Caveat: the force on the particle is ``-f_n * normal + f_t``; the partner receives its
     negative.  Coulomb's limit uses only the elastic repulsion f_e = -k_n delta_n.
     """
+    if resolved or (implicit and damping and gap_rate is not None):
+        return timed_contact_law(gap, normal, v_rel, history, params, friction=friction,
+                                 adhesion=adhesion, damping=damping, gap_rate=gap_rate,
+                                 clamp=clamp, resolved=resolved,
+                                 implicit=implicit and gap_rate is not None, kappa=kappa)
     touching = gap < 0
     f_elastic = jnp.where(touching, -gap, 0.0)
     f_n = f_elastic
@@ -165,13 +183,21 @@ def contact_law(
     energy = 0.5 * f_elastic**2
     if not friction:
         return f_n, None, None, energy
+    f_t, xi, spring_energy = _spring(normal, v_rel, history, params, touching, f_elastic)
+    return f_n, f_t, xi, energy + spring_energy
 
+
+def _spring(normal, v_rel, history, params: ContactParams, touching, f_elastic,
+            increment=None):
+    """The tangential spring: (f_t, new elongation, its energy).  ``increment`` scales
+    this step's elongation increment (the part of the step in contact); None: 1."""
     # Bring the old spring into the new tangent plane, keeping its length (SPEC 2).
     old_sq = dot(history, history)
     projected = sub(history, scale(normal, dot(history, normal)))
     length_ratio = safe_sqrt(old_sq) * safe_rsqrt(dot(projected, projected))
     v_tangent = sub(v_rel, scale(normal, dot(v_rel, normal)))
-    xi = add(scale(projected, length_ratio), scale(v_tangent, params.dt))
+    step = params.dt if increment is None else params.dt * increment
+    xi = add(scale(projected, length_ratio), scale(v_tangent, step))
     xi_sq = dot(xi, xi)
     limit = params.mu * f_elastic
     # Coulomb: |k_t xi| > mu f_e  <=>  k_t^2 xi^2 > (mu f_e)^2 (both sides >= 0)
@@ -179,5 +205,81 @@ def contact_law(
     shrink = jnp.where(touching,
                        jnp.where(sliding, limit * safe_rsqrt(params.kt**2 * xi_sq), 1.0), 0.0)
     xi = scale(xi, shrink)
-    energy = energy + 0.5 * params.kt * dot(xi, xi)
-    return f_n, jnp.stack(scale(xi, -params.kt)), jnp.stack(xi), energy
+    return jnp.stack(scale(xi, -params.kt)), jnp.stack(xi), 0.5 * params.kt * dot(xi, xi)
+
+
+def in_contact(gap, rate, dt, resolved: bool):
+    """(w, f_e) of contacts at the end of a step: the part of the force window spent in
+    contact and the mean elastic force over it.
+
+    ``resolved`` off: w is 1 where the gap is negative, else 0, and f_e = max(-gap, 0).
+    On: velocity Verlet applies a force sampled at t as the impulse dt F over the window
+    [t - dt/2, t + dt/2], so w is the part of that window in which the gap, continued
+    linearly at its rate, is negative, w = clip(1/2 - gap/(|rate| dt), 0, 1), the same for
+    a contact's onset and release, and f_e is the window mean of max(-gap, 0): the point
+    value where the window lies inside the contact, else |rate| dt w^2/2 (continuous, with
+    a continuous derivative, in the gap)."""
+    if not resolved:
+        touching = gap < 0
+        return jnp.where(touching, 1.0, 0.0).astype(gap.dtype), jnp.where(touching, -gap, 0.0)
+    span = jnp.abs(rate) * dt
+    outside = 2.0 * jnp.abs(gap) >= span
+    w = jnp.where(outside, jnp.where(gap < 0, 1.0, 0.0),
+                  0.5 - gap / jnp.where(outside, 1.0, span))
+    return w, jnp.where(w >= 1.0, -gap, 0.5 * span * w * w)
+
+
+def timed_contact_law(gap, normal, v_rel, history, params: ContactParams, *, friction: bool,
+                      adhesion: bool, damping: bool, gap_rate, clamp: bool, resolved: bool,
+                      implicit: bool, kappa):
+    """:func:`contact_law` with the contact's timing resolved inside the step and/or the
+    damping at the contact's own implicit end-of-step rate (same arguments and returns).
+
+    ``resolved`` (scene key ``contact_timing = "resolved"``): the elastic force is its mean
+    over the force window and the damping and adhesion are scaled by the part w of the
+    window in contact (:func:`in_contact`); the tangential spring's increment is scaled by
+    the part of the step since the onset.  A contact that opens and closes inside one
+    step is not seen (as before): the gap is continued linearly from the step's end.
+
+    ``implicit`` (``damping_velocity = "implicit"``): the predicted rate ``gap_rate`` (old
+    forces) is corrected for the change of this contact's own force over the step,
+    r = r_pred + (dt/2) kappa (f_n(r) - f_n,prev), solved for r (linear in r); f_n,prev is
+    the contact's force one step back, at the gap - dt r_half and the rate
+    2 r_half - r_pred (both known).  The other contacts' forces stay at their old values,
+    as in the prediction.  On one contact this is the implicit rule
+    v(t + dt) = v(t + dt/2) + (dt/2) F(x(t + dt), v(t + dt)).
+
+    Every quantity is computed from the gap, the normal and the velocity differences, so
+    both rows of a pair get the same values and the forces stay exact negatives."""
+    dt = params.dt
+    rate_half = -dot(v_rel, normal)
+    rate = rate_half if gap_rate is None else gap_rate
+    fc = params.fc if adhesion else 0.0
+    if implicit and damping:
+        g_prev, r_prev = gap - dt * rate_half, 2.0 * rate_half - rate
+        w_prev, elastic_prev = in_contact(g_prev, r_prev, dt, resolved)
+        f_prev = elastic_prev - w_prev * (2.0 * params.alpha_n * r_prev + fc)
+        w, elastic = in_contact(gap, rate, dt, resolved)
+        half = 0.5 * dt * kappa
+        rate = (rate + half * (elastic - w * fc - f_prev)) / (
+            1.0 + half * 2.0 * params.alpha_n * w)
+    w, f_elastic = in_contact(gap, rate, dt, resolved)
+    f_n = f_elastic
+    if damping:
+        f_n = f_n - w * (2.0 * params.alpha_n * rate)
+        if clamp:
+            f_n = jnp.maximum(f_n, 0.0)
+    if adhesion:
+        f_n = f_n - w * params.fc
+    touching = gap < 0
+    energy = 0.5 * jnp.where(touching, -gap, 0.0) ** 2
+    if not friction:
+        return f_n, None, None, energy
+    increment = None
+    if resolved:
+        g_prev = gap - dt * rate_half
+        onset = touching & (g_prev > 0)
+        increment = jnp.where(onset, gap / jnp.where(onset, gap - g_prev, 1.0), 1.0)
+    f_t, xi, spring_energy = _spring(normal, v_rel, history, params, touching, f_elastic,
+                                     increment)
+    return f_n, f_t, xi, energy + spring_energy

@@ -57,11 +57,13 @@ def _per_particle(vec):
 
 
 def _apply_law(gap, normal, v_rel, history, params: ContactParams, *, friction: bool,
-               adhesion: bool, damping: bool, gap_rate=None, clamp: bool = False):
+               adhesion: bool, damping: bool, gap_rate=None, clamp: bool = False,
+               resolved: bool = False, implicit: bool = False, kappa=1.0):
     """The contact law on (slot, N) contacts, summed into per-particle force and torque."""
     f_n, f_t, history, energy = contact_law(
         gap, normal, v_rel, history, params, friction=friction, adhesion=adhesion,
-        damping=damping, gap_rate=gap_rate, clamp=clamp)
+        damping=damping, gap_rate=gap_rate, clamp=clamp, resolved=resolved,
+        implicit=implicit, kappa=kappa)
     force = scale(normal, -f_n)
     torque = None
     if friction:
@@ -135,7 +137,8 @@ def pair_forces(positions, velocities, spins, idx, history, params, physics: Phy
     force, torque, _, history, energy = _apply_law(
         gap, normal, v_rel, history, law, friction=physics.friction,
         adhesion=physics.adhesion, damping=physics.damping, gap_rate=gap_rate,
-        clamp=physics.clamp)
+        clamp=physics.clamp, resolved=physics.resolved, implicit=physics.implicit_damping,
+        kappa=2.0)  # two unit masses
     energy = 0.5 * energy
     if physics.pair_float32:
         dt = positions.dtype
@@ -205,10 +208,14 @@ def wall_forces(positions, velocities, spins, walls, wall_velocities, wall_histo
     gap_rate = None
     if physics.damping and damp_v is not None:
         gap_rate = -dot(relative(damp_v, predicted[1]), normal)
+    kappa = 1.0
+    if physics.implicit_damping and physics.moving_walls:
+        kappa = 1.0 + 1.0 / params.wall_mass
     force, torque, f_n, history, energy = _apply_law(
         gap, normal, v_rel, history, contact_params(params, wall=True), friction=frictional,
         adhesion=physics.wall_adhesion, damping=physics.damping, gap_rate=gap_rate,
-        clamp=physics.clamp)
+        clamp=physics.clamp, resolved=physics.resolved, implicit=physics.implicit_damping,
+        kappa=kappa)
     if slots is None:
         return force, torque, forces_on_walls(f_n.T, near_hi.T), history, energy
     # Padding slots (index N) are dropped: every real particle appears once.

@@ -118,11 +118,16 @@ KEYS: dict[str, tuple[type | tuple[type, ...], Any, str]] = {
     "pair_damping_mass": (str, "reduced", '"reduced" (pair damping with m_i m_j/(m_i + m_j), '
                           'as the reference\'s code) or "particle" (with the particle mass m)'),
     "damping_velocity": (str, "predicted", '"predicted" (damping at the end-of-step velocity '
-                         'predicted from the last forces: second order) or "half_step" (at the '
-                         "half-step velocity, as LAMMPS nve/sphere: first order)"),
+                         'predicted from the last forces: second order), "half_step" (at the '
+                         "half-step velocity, as LAMMPS nve/sphere: first order) or "
+                         '"implicit" (the prediction corrected for the change of the '
+                         "contact's own force over the step, solved implicitly)"),
     "normal_clamp": (bool, False, "whether the elastic plus viscous normal force is clamped "
                      "at zero before the adhesion, f_n = max(f_e + f_v, 0) - f_c (the "
                      "reference code's law: the damping never pulls)"),
+    "contact_timing": (str, "step", '"step" (a contact\'s forces switch on and off at step '
+                       'ends) or "resolved" (onset and release resolved inside the step: the '
+                       "forces act for the part of the step the contact exists)"),
     "diameter_m": ((int, float), 1.0e-4, "particle diameter d [m] (> 0)"),
     "density_kg_m3": ((int, float), 2500.0, "particle density rho [kg/m^3] (> 0)"),
     "walls": (str, "pressure", '"pressure" (walls pushed by p S) or "fixed" (walls never move)'),
@@ -197,6 +202,7 @@ class Scene:
     pair_damping_mass: str
     damping_velocity: str
     normal_clamp: bool
+    contact_timing: str
     diameter_m: float
     density_kg_m3: float
     walls: str
@@ -251,8 +257,11 @@ class Scene:
         _require("wall_friction", c["wall_friction"] >= 0, ">= 0", c["wall_friction"])
         _require("pair_damping_mass", c["pair_damping_mass"] in ("reduced", "particle"),
                  '"reduced" or "particle"', c["pair_damping_mass"])
-        _require("damping_velocity", c["damping_velocity"] in ("predicted", "half_step"),
-                 '"predicted" or "half_step"', c["damping_velocity"])
+        _require("damping_velocity",
+                 c["damping_velocity"] in ("predicted", "half_step", "implicit"),
+                 '"predicted", "half_step" or "implicit"', c["damping_velocity"])
+        _require("contact_timing", c["contact_timing"] in ("step", "resolved"),
+                 '"step" or "resolved"', c["contact_timing"])
         _require(
             "initial_void_ratio",
             1.2 <= c["initial_void_ratio"] <= 20.0,

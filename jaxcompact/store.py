@@ -39,7 +39,7 @@ SCHEMA_VERSION = 1
 #: Scene keys added after campaigns were stored, at the value every earlier run had: a
 #: scene at that value keeps the name it had before the key existed, so old campaign files
 #: resume and merge with new code.
-LATER_KEYS = {"normal_clamp": False}
+LATER_KEYS = {"normal_clamp": False, "contact_timing": "step"}
 
 
 def run_id(scene) -> str:

@@ -109,10 +109,10 @@ def test_a_scene_without_the_clamp_keeps_its_earlier_run_id():
     import hashlib
     import json
 
-    from jaxcompact.store import run_id
+    from jaxcompact.store import LATER_KEYS, run_id
 
     scene = scene_for(10, sigma_c_mpa=3.0)
-    before = {k: v for k, v in scene.to_dict().items() if k != "normal_clamp"}
+    before = {k: v for k, v in scene.to_dict().items() if k not in LATER_KEYS}
     digest = hashlib.sha1(json.dumps(before, sort_keys=True, default=str).encode())
     assert run_id(scene) == "run-" + digest.hexdigest()[:12]
     assert run_id(scene.replace(normal_clamp=True)) != run_id(scene)
