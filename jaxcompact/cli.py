@@ -179,16 +179,15 @@ def cmd_run(args) -> int:
 def cmd_sweep(args) -> int:
     _check_toml(args.sweep)  # before JAX loads, as the scene checks below cannot be
     _out_file(args.out, "campaign.h5")
-    from .sweep import describe, load_sweep, select
+    from .sweep import choose_executor, describe, load_sweep, select
 
     campaign = select(load_sweep(args.sweep, _overrides(args.set)), _pairs(args.only, "--only"))
     out = _out_file(args.out, "campaign.h5")
-    if args.batch < 1:
-        raise InputError("--batch", f"must be >= 1, got {args.batch}")
     if args.time_limit is not None and args.time_limit <= 0:
         raise InputError("--time-limit", f"must be > 0 hours, got {args.time_limit}")
     if args.scheduler and args.executor != "dask":
         raise InputError("--scheduler", "only applies to --executor dask")
+    executor, batch = choose_executor(args.executor, args.batch, args.workers)
     warned = {w for scene in campaign.scenes for w in scene.warnings()}
     for warning in sorted(warned):
         print(f"warning: {warning}", file=sys.stderr)
@@ -197,7 +196,7 @@ def cmd_sweep(args) -> int:
     from .sweep import run_campaign
 
     try:
-        summary = run_campaign(campaign, out, batch=args.batch, executor=args.executor,
+        summary = run_campaign(campaign, out, batch=batch, executor=executor,
                                scheduler=args.scheduler, workers=args.workers,
                                task_size=args.task_size,
                                with_configuration=args.configurations,
@@ -579,8 +578,11 @@ def build_parser() -> argparse.ArgumentParser:
         "sweep", help="run (or resume) a campaign and write CAMPAIGN.h5",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description=_para("Run every point of a sweep file that CAMPAIGN.h5 does not hold "
-                          "yet. Scenes that share N, dtype, physics switches and box run as "
-                          "one compiled, vmapped batch whose finished slots are refilled. "
+                          "yet, at the fastest this machine gives with no options: on a CPU "
+                          "one pinned, single-threaded worker process per core, each run "
+                          "alone; on a GPU (or with --batch) scenes that share N, dtype, "
+                          "physics switches and box run as one compiled, vmapped batch whose "
+                          "finished slots are refilled. "
                           "Each finished run is stored at once and atomically: a killed sweep "
                           "loses only the runs in flight, and rerunning the same command "
                           "resumes it. The last line counts the runs done, converged, failed "
@@ -592,18 +594,22 @@ def build_parser() -> argparse.ArgumentParser:
         + scene_help)
     sweep.add_argument("sweep", help="sweep TOML file")
     sweep.add_argument("--out", required=True, help="campaign HDF5 file (created or resumed)")
-    sweep.add_argument("--batch", type=int, default=16,
-                       help="slots per compiled batch (default 16; on a CPU, 1 with one "
-                            "pinned process per core is fastest at N = 500 (README, "
-                            "Performance); on a GPU use hundreds)")
-    sweep.add_argument("--executor", choices=("local", "dask"), default="local",
-                       help="local: in this process, the batch split over all local JAX "
-                            "devices; dask: batches as tasks on a Dask cluster")
+    sweep.add_argument("--batch", type=int, default=None,
+                       help="slots per compiled batch; given alone, one in-process batch "
+                            "(--executor local). Default: 1 per worker process on a CPU, 16 "
+                            "on a GPU (there use hundreds)")
+    sweep.add_argument("--executor", choices=("processes", "local", "dask"), default=None,
+                       help="processes: one pinned, single-threaded worker process per "
+                            "core, each run alone (the default on a CPU); local: in this "
+                            "process, the batch split over all local JAX devices (the "
+                            "default on a GPU); dask: batches as tasks on a Dask cluster")
     sweep.add_argument("--scheduler", default=None, metavar="ADDRESS",
                        help="address of a running Dask scheduler (default: start a "
                             "LocalCluster)")
     sweep.add_argument("--workers", type=int, default=None,
-                       help="LocalCluster workers, one thread each (default: one per core)")
+                       help="worker processes (--executor processes, implied when given "
+                            "alone) or LocalCluster workers, one thread each (default: one "
+                            "per core)")
     sweep.add_argument("--task-size", type=int, default=None,
                        help="runs per Dask task (default 4 x batch)")
     sweep.add_argument("--order", choices=("spread", "file"), default="spread",

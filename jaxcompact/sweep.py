@@ -11,10 +11,13 @@ Sweep file (TOML)::
     [[point]]            # optional extra explicit points (keys over the base)
     sigma_c_mpa = 400
 
-Executors: ``local`` runs every shape group in this process as a refilled, vmapped batch
-(its batch axis split over the local JAX devices when there are several); ``dask`` sends
-pieces of the groups as tasks to a Dask distributed cluster (a LocalCluster unless a
-scheduler address is given) and the client alone writes the store.
+Executors: ``processes`` (the default on a CPU) runs one pinned, single-threaded worker
+process per core, each run alone at batch width 1, this process writing the store (see
+:mod:`jaxcompact.workers`); ``local`` (the default on a GPU, and whenever a batch width is
+given) runs every shape group in this process as a refilled, vmapped batch (its batch axis
+split over the local JAX devices when there are several); ``dask`` sends pieces of the
+groups as tasks to a Dask distributed cluster (a LocalCluster unless a scheduler address is
+given) and the client alone writes the store.
 """
 
 from __future__ import annotations
@@ -32,14 +35,17 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import jax
+
 from .batch import Batch, shape_key
 from .integrate import TRACES
 from .scene import KEYS, InputError, Scene, SceneError, suggest, unknown_key
 from .store import CampaignStore, run_id
+from .workers import SINGLE_THREAD_XLA, WORKER_BATCH, run_processes
 
-#: XLA settings for one-thread workers: small systems run faster one per core than split
-#: over two (measured in the throughput benchmark), so a CPU cluster runs one per core.
-SINGLE_THREAD_XLA = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+EXECUTORS = ("processes", "local", "dask")
+#: Batch width of the in-process executors when none is given.
+DEFAULT_BATCH = 16
 
 
 @dataclasses.dataclass
@@ -211,22 +217,53 @@ def run_batch(scenes: list[Scene], width: int, capacity_multiplier: float = 1.25
     return results
 
 
-def run_campaign(campaign: Campaign, out: str | Path, batch: int = 16,
-                 executor: str = "local", scheduler: str | None = None,
+def choose_executor(executor: str | None = None, batch: int | None = None,
+                    workers: int | None = None) -> tuple[str, int]:
+    """The executor and batch width a sweep runs with, from what was asked.  Nothing asked:
+    the fastest this machine gives, one pinned single-threaded worker process per core at
+    batch width 1 on a CPU backend, one in-process batch of 16 otherwise (a GPU).  A batch
+    width alone asks for one in-process batch of that width; ``workers`` alone for that many
+    worker processes."""
+    if executor is not None and executor not in EXECUTORS:
+        raise InputError("--executor", "must be " + ", ".join(f'"{e}"' for e in EXECUTORS)
+                         + f", got {executor!r}")
+    if batch is not None and batch < 1:
+        raise InputError("--batch", f"must be >= 1, got {batch}")
+    if workers is not None and workers < 1:
+        raise InputError("--workers", f"must be >= 1, got {workers}")
+    if executor is None:
+        if batch is not None:
+            executor = "local"
+        elif workers is not None:
+            executor = "processes"
+        else:
+            # The backend is looked at only here, once the input has been checked.
+            executor = "processes" if jax.default_backend() == "cpu" else "local"
+    if executor == "processes":
+        if batch not in (None, WORKER_BATCH):
+            raise InputError("--batch", f"worker processes run at batch width {WORKER_BATCH}; "
+                                        "a wider batch runs in one process (--executor local)")
+        return executor, WORKER_BATCH
+    if executor == "local" and workers is not None:
+        raise InputError("--workers", "applies to --executor processes or dask")
+    return executor, batch or DEFAULT_BATCH
+
+
+def run_campaign(campaign: Campaign, out: str | Path, batch: int | None = None,
+                 executor: str | None = None, scheduler: str | None = None,
                  workers: int | None = None, task_size: int | None = None,
                  with_configuration: bool = False, retry_failed: bool = False,
                  time_limit_h: float | None = None, progress: SweepProgress | None = None,
                  log: Callable[[str], None] | None = None,
                  order: str = "spread") -> dict[str, Any]:
     """Run every scene of ``campaign`` that ``out`` does not hold yet; returns a summary.
-    ``order``: "spread" (default; see :func:`spread_order`) or "file"."""
+    ``executor``/``batch``/``workers``: see :func:`choose_executor` (left out: the fastest
+    for this machine).  ``order``: "spread" (default; see :func:`spread_order`; worker
+    processes take the costliest runs, N x max_steps, first) or "file"."""
     log = log or (lambda msg: print(msg, file=sys.stderr))
-    if batch < 1:
-        raise InputError("--batch", f"must be >= 1, got {batch}")
-    if executor not in ("local", "dask"):
-        raise InputError("--executor", f'must be "local" or "dask", got {executor!r}')
     if order not in ("spread", "file"):
         raise InputError("--order", f'must be "spread" or "file", got {order!r}')
+    executor, batch = choose_executor(executor, batch, workers)
     attrs = {"campaign": campaign.name, "campaign_toml": campaign.text}
     store = CampaignStore(out, attrs, with_configuration=with_configuration)
     try:
@@ -243,12 +280,19 @@ def run_campaign(campaign: Campaign, out: str | Path, batch: int = 16,
         progress = progress or SweepProgress(len(campaign.scenes), already)
         deadline = None if time_limit_h is None else time.monotonic() + 3600.0 * time_limit_h
         stored = []
+        traces = 0
 
         def keep(result):
             stored.append(store.add(result))
             progress.result(result)
 
-        if executor == "local":
+        if executor == "processes":
+            if order == "spread":
+                # The longest runs first (stable: spread order among equals), so that no
+                # core is left with a long run while the others have nothing to do.
+                todo.sort(key=lambda s: -s.n_particles * s.max_steps)
+            traces = run_processes(todo, keep, progress, workers, deadline, log)
+        elif executor == "local":
             _run_local(groups, batch, keep, progress, deadline, log)
         else:
             _run_dask(groups, batch, keep, progress, scheduler, workers,
@@ -258,7 +302,7 @@ def run_campaign(campaign: Campaign, out: str | Path, batch: int = 16,
     finally:
         store.close()
     return {"stored": len(stored), "already": already, "groups": len(groups),
-            "traces": sum(TRACES.values())}
+            "traces": sum(TRACES.values()) + traces, "executor": executor, "batch": batch}
 
 
 def _run_local(groups, batch, keep, progress, deadline, log) -> None:

@@ -214,9 +214,35 @@ pressure_mpa = [0.1, 1.0]
 """
 
 
-def _sweep_cmd(path, out, *extra):
+#: Two runs too short for the stop rule, of the shape the batch tests compile.
+SHORT = SWEEP.format(steps=500).replace("[0.05, 1.0, 10.0]", "[0.05, 10.0]") \
+    .replace("[0.1, 1.0]", "[0.5]")
+
+
+def _sweep_cmd(path, out, options=("--batch", "2")):
     return [sys.executable, "-m", "jaxcompact.cli", "sweep", str(path), "--out", str(out),
-            "--batch", "2", *extra]
+            *options]
+
+
+def _children(pid: int) -> list[int]:
+    """Processes whose parent is ``pid`` (from /proc)."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            found.append(int(stat.parent.name))
+    return found
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
 
 
 def _stored(out: Path) -> int:
@@ -228,14 +254,19 @@ def _stored(out: Path) -> int:
         return 0
 
 
-def test_killed_sweep_resumes_without_loss_or_duplicates(tmp_path):
+@pytest.mark.parametrize("options", [("--batch", "2"), ()], ids=["batch", "default"])
+def test_killed_sweep_resumes_without_loss_or_duplicates(tmp_path, options):
+    """One process with a batch, and the default (on a CPU: a coordinator and a worker
+    process per core, the kill hitting the coordinator): the runs stored survive, the
+    workers end with their coordinator, and a rerun stores each pending run once."""
     from jaxcompact.store import read_runs
 
     sweep = tmp_path / "kill.toml"
     sweep.write_text(SWEEP.format(steps=2500))
     out = tmp_path / "kill.h5"
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen(_sweep_cmd(sweep, out), stdout=subprocess.PIPE,
+    # The default's executor follows the backend: worker processes on a CPU.
+    env = dict(os.environ, PYTHONUNBUFFERED="1", JAX_PLATFORMS="cpu")
+    proc = subprocess.Popen(_sweep_cmd(sweep, out, options), stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, env=env)
     try:
         deadline = time.monotonic() + 300
@@ -244,11 +275,19 @@ def test_killed_sweep_resumes_without_loss_or_duplicates(tmp_path):
         assert proc.poll() is None, "the sweep ended before it could be killed"
         seen = _stored(out)
         assert seen >= 1, "no run was stored within 300 s"
+        workers = _children(proc.pid)
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
     finally:
         if proc.poll() is None:
             proc.kill()
+    if not options:
+        assert workers, "the default sweep started no worker process"
+        # A worker whose coordinator has gone ends itself (it polls once a second).
+        ended = time.monotonic() + 30
+        while any(map(_alive, workers)) and time.monotonic() < ended:
+            time.sleep(0.2)
+        assert not any(map(_alive, workers))
     # Killed by the signal, not ended on its own: the kill really came mid-sweep.
     assert proc.returncode == -signal.SIGKILL
     before = read_runs(out)  # opens: whatever the kill interrupted, the file is complete
@@ -256,7 +295,8 @@ def test_killed_sweep_resumes_without_loss_or_duplicates(tmp_path):
     assert len(before) >= seen
     # ... and the kill left work to resume (the sweep had not ended, see above).
     assert len(before) < 6
-    done = subprocess.run(_sweep_cmd(sweep, out), capture_output=True, text=True, env=env)
+    done = subprocess.run(_sweep_cmd(sweep, out, options), capture_output=True, text=True,
+                          env=env)
     assert done.returncode == 0, done.stderr
     assert f"{len(before)} of 6 runs already stored" in done.stderr
     # The rerun ran exactly the runs the kill left pending, no more.
@@ -269,7 +309,8 @@ def test_killed_sweep_resumes_without_loss_or_duplicates(tmp_path):
         assert fh.attrs["schema_version"] == 1
     for rid, run in before.items():
         assert after[rid]["attrs"]["void_ratio"] == run["attrs"]["void_ratio"]
-    again = subprocess.run(_sweep_cmd(sweep, out), capture_output=True, text=True, env=env)
+    again = subprocess.run(_sweep_cmd(sweep, out, options), capture_output=True, text=True,
+                           env=env)
     assert again.returncode == 0 and "6 of 6 runs already stored" in again.stderr
 
 
@@ -287,8 +328,7 @@ def test_dask_executor_stores_what_local_stores(tmp_path, monkeypatch):
     monkeypatch.setattr(tempfile, "tempdir", str(system_tmp))
 
     sweep = tmp_path / "dask.toml"
-    sweep.write_text(SWEEP.format(steps=500).replace("[0.05, 1.0, 10.0]", "[0.05, 10.0]")
-                     .replace("[0.1, 1.0]", "[0.5]"))
+    sweep.write_text(SHORT)
     campaign = load_sweep(sweep)
     quiet = lambda msg: None  # noqa: E731
     run_campaign(campaign, tmp_path / "local.h5", batch=2, log=quiet)
@@ -307,6 +347,75 @@ def test_dask_executor_stores_what_local_stores(tmp_path, monkeypatch):
                                    rtol=0, atol=1e-9)
 
 
+def _same_runs(a: dict, b: dict) -> None:
+    """Two campaigns' stored runs are equal bit for bit (but for the wall-clock time)."""
+    assert sorted(a) == sorted(b)
+    for rid in a:
+        keys = set(a[rid]["attrs"]) - {"wall_time_s"}
+        assert keys == set(b[rid]["attrs"]) - {"wall_time_s"}
+        for key in keys:
+            x, y = a[rid]["attrs"][key], b[rid]["attrs"][key]
+            assert x == y or (x != x and y != y), (rid, key, x, y)  # NaN equals NaN here
+        for group in ("series", "profile", "final"):
+            assert sorted(a[rid][group]) == sorted(b[rid][group])
+            for key, value in a[rid][group].items():
+                assert np.array_equal(value, b[rid][group][key], equal_nan=True), (rid, key)
+
+
+def test_default_sweep_runs_on_worker_processes_as_one_process_at_batch_1(tmp_path):
+    """With no executor, batch or workers given, a CPU sweep runs one pinned single-threaded
+    worker process per core (two here, one per run), each run alone: the stored runs are
+    those of --batch 1 in one process, bit for bit."""
+    import jax
+
+    from jaxcompact.store import read_runs
+    from jaxcompact.sweep import load_sweep, run_campaign
+    from jaxcompact.workers import cores
+
+    if jax.default_backend() != "cpu":
+        pytest.skip("the default executor is the in-process batch on this backend")
+    sweep = tmp_path / "default.toml"
+    sweep.write_text(SHORT)
+    campaign = load_sweep(sweep)
+    logged = []
+    one = run_campaign(campaign, tmp_path / "one.h5", batch=1, log=logged.append)
+    assert (one["executor"], one["batch"]) == ("local", 1)
+    assert not any("worker process" in line for line in logged)
+    default = run_campaign(campaign, tmp_path / "default.h5", log=logged.append)
+    assert (default["executor"], default["batch"], default["stored"]) == ("processes", 1, 2)
+    workers = min(len(cores()), 2)
+    assert any(line.startswith(f"{workers} worker process(es)") for line in logged)
+    assert default["traces"] >= 1  # the workers' compilations are counted
+    assert not (tmp_path / "default.h5.parts").exists()
+    assert not (tmp_path / "default.h5.lock").exists()
+    _same_runs(read_runs(tmp_path / "default.h5"), read_runs(tmp_path / "one.h5"))
+
+
+def test_options_override_the_default_executor(monkeypatch):
+    from jaxcompact import sweep
+
+    choose = sweep.choose_executor
+    monkeypatch.setattr(sweep.jax, "default_backend", lambda: "cpu")
+    assert choose() == ("processes", 1)
+    assert choose(workers=3) == ("processes", 1)
+    assert choose(batch=4) == ("local", 4)
+    assert choose(batch=1) == ("local", 1)  # one process, as in a hand-made per-core slice
+    assert choose("local") == ("local", 16)
+    assert choose("processes", batch=1, workers=2) == ("processes", 1)
+    assert choose("dask", workers=2) == ("dask", 16)
+    assert choose("dask", batch=1) == ("dask", 1)
+    monkeypatch.setattr(sweep.jax, "default_backend", lambda: "gpu")
+    assert choose() == ("local", 16)
+    assert choose(batch=256) == ("local", 256)
+    for bad, option in ((dict(executor="processes", batch=4), "--batch"),
+                        (dict(executor="local", workers=2), "--workers"),
+                        (dict(workers=0), "--workers"), (dict(batch=0), "--batch"),
+                        (dict(executor="threads"), "--executor")):
+        with pytest.raises(InputError) as err:
+            choose(**bad)
+        assert err.value.source == option
+
+
 def test_sweep_says_when_no_run_converged(tmp_path, capsys):
     from jaxcompact.cli import main
     from jaxcompact.store import read_runs
@@ -314,8 +423,7 @@ def test_sweep_says_when_no_run_converged(tmp_path, capsys):
     # The dask test's local campaign (same shape, so no new compilation): 500 steps are
     # too few for the stop rule at any point.
     sweep = tmp_path / "short.toml"
-    sweep.write_text(SWEEP.format(steps=500).replace("[0.05, 1.0, 10.0]", "[0.05, 10.0]")
-                     .replace("[0.1, 1.0]", "[0.5]"))
+    sweep.write_text(SHORT)
     out = tmp_path / "short.h5"
     assert main(["sweep", str(sweep), "--out", str(out), "--batch", "2"]) == 0
     captured = capsys.readouterr()
@@ -429,6 +537,9 @@ def test_cli_sweep_rejects_bad_input_without_writing(tmp_path):
     good = tmp_path / "good.toml"
     good.write_text("[scene]\nn_particles = 10\n")
     assert main(["sweep", str(good), "--out", str(tmp_path / "x.h5"), "--batch", "0"]) == 2
+    for options in (["--executor", "processes", "--batch", "4"],
+                    ["--executor", "local", "--workers", "2"], ["--workers", "0"]):
+        assert main(["sweep", str(good), "--out", str(tmp_path / "x.h5"), *options]) == 2
     assert not (tmp_path / "x.h5").exists()
 
 
