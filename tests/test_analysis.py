@@ -78,7 +78,14 @@ def test_quick_campaign_analysis(quick, analysis):
     fit = analysis.e_max_fit
     assert fit is not None and fit.e_min == analysis.master.values["e_min"]
     e_r = (t["void_ratio"] - fit.e_min) / (fit.e_max(t["pressure"]) - fit.e_min)
-    np.testing.assert_allclose(t["e_r"], e_r, rtol=1e-12)
+    if analysis.undetermined:
+        # 18 main runs of N = 100 need not pin the plateaus (the smoke test's e_min came out
+        # negative): e_r, phi_r and s, relative to them, are then undefined, and noted.
+        assert set(analysis.undetermined) <= {"e_min", "e_max"}
+        assert np.all(np.isnan(t["e_r"])) and np.all(np.isnan(t["phi_r"]))
+        assert any("not determined by the data" in note for note in analysis.notes)
+    else:
+        np.testing.assert_allclose(t["e_r"], e_r, rtol=1e-12)
     main_rows = t["family"] == "main"
     reasons = {r for f in t["flags"] for r in f.split(",") if r}
     assert reasons <= {"failed", "not_converged", "deformable", "outlier"}

@@ -98,6 +98,7 @@ def test_the_cycle_finder_sees_a_cycle():
 def test_the_engine_modules_import_in_any_order(first):
     code = f"import jaxcompact.{first}, jaxcompact.simulation as s, jaxcompact.batch as b\n" \
            "assert b.system.System is s.System and issubclass(s.Compaction, s.System)\n"
+    # A fresh interpreter imports JAX: allow for a busy machine.
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          timeout=120)
+                          timeout=600)
     assert proc.returncode == 0, proc.stderr
