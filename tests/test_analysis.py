@@ -152,7 +152,15 @@ def test_figures_every_kind(quick, analysis, tmp_path):
     from jaxcompact.figures import make_figures
 
     files, notices = make_figures(read_runs(quick), analysis, tmp_path, ("png",))
-    assert {f.stem for f in files} == STEMS, notices
+    stems = STEMS
+    if analysis.undetermined:
+        # Plateaus the runs do not pin: the figures of e_r, phi_r and s are skipped, saying so.
+        relative = {"e_r_vs_eta_star", "s_vs_eta_star", "e_r_vs_x", "s_vs_x",
+                    "e_r_vs_Zminus_over_Z"}
+        stems = STEMS - relative
+        skipped = {n.split(":")[0] for n in notices if "not determined by the data" in n}
+        assert skipped == relative, notices
+    assert {f.stem for f in files} == stems, notices
     assert all(f.stat().st_size > 10_000 for f in files)
 
 
