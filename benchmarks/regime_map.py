@@ -46,6 +46,10 @@ REGIMES: dict[str, tuple[str, str, list[str]]] = {
                               [f"kinetic_pressure_mpa={3 * P0}", "wall_mass_ratio=384.0"]),
     "agitation_3p0_mass_div4": ("p_k, m_w", "3 p_0, areal / 4",
                                 [f"kinetic_pressure_mpa={3 * P0}", "wall_mass_ratio=24.0"]),
+    "agitation_p0_mass_x4": ("p_k, m_w", "p_0, areal x 4",
+                             [f"kinetic_pressure_mpa={P0}", "wall_mass_ratio=384.0"]),
+    "agitation_p0_mass_div4": ("p_k, m_w", "p_0, areal / 4",
+                               [f"kinetic_pressure_mpa={P0}", "wall_mass_ratio=24.0"]),
 }
 
 SINGLE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
@@ -71,14 +75,15 @@ SLICES = {
 #: every regime first, then the plateau's fall with p, then the dense point and the pair.
 QUEUES = {
     0: [("base", 1, "low"), ("mass_1e5", 1, "low"), ("mass_1e4", 1, "low"),
-        ("agitation_p0_10", 1, "low"), ("base", 1, "fall"), ("mass_1e5", 1, "fall"),
-        ("mass_1e4", 1, "fall"), ("base", 1, "rest"), ("mass_1e5", 1, "rest"),
+        ("agitation_p0_10", 1, "low"), ("mass_1e5", 1, "fall"), ("mass_1e4", 1, "fall"),
+        ("mass_1e5", 1, "rest"), ("base", 1, "fall"), ("base", 1, "rest"),
         ("mass_1e4", 1, "rest"), ("mass_1e3", 1, "fall"), ("base", 2, "all")],
     1: [("agitation_3p0", 1, "low"), ("agitation_p0", 1, "low"), ("agitation_3p0", 1, "fall"),
         ("agitation_3p0_mass_x4", 1, "low"), ("agitation_3p0_mass_div4", 1, "low"),
-        ("mass_1e3", 1, "low"), ("agitation_p0", 1, "fall"), ("agitation_3p0", 1, "rest"),
-        ("agitation_p0_10", 1, "fall"), ("agitation_p0", 1, "rest"),
-        ("agitation_p0_10", 1, "rest"), ("mass_1e3", 1, "rest"), ("agitation_3p0", 2, "all")],
+        ("agitation_p0", 1, "fall"), ("agitation_p0_mass_x4", 1, "low"),
+        ("agitation_p0_mass_div4", 1, "low"), ("agitation_p0", 1, "rest"),
+        ("mass_1e3", 1, "low"), ("agitation_3p0", 1, "rest"), ("agitation_p0_10", 1, "fall"),
+        ("agitation_p0_10", 1, "rest"), ("mass_1e3", 1, "rest"), ("agitation_p0", 2, "all")],
 }
 
 
