@@ -50,6 +50,9 @@ REGIMES: dict[str, tuple[str, str, list[str]]] = {
                              [f"kinetic_pressure_mpa={P0}", "wall_mass_ratio=384.0"]),
     "agitation_p0_mass_div4": ("p_k, m_w", "p_0, areal / 4",
                                [f"kinetic_pressure_mpa={P0}", "wall_mass_ratio=24.0"]),
+    # the same regime at N = 2000 (the check of the chosen defaults at two sizes)
+    "agitation_p0_n2000": ("p_k, N", "p_0, N = 2000",
+                           [f"kinetic_pressure_mpa={P0}", "n_particles=2000"]),
 }
 
 SINGLE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
@@ -68,6 +71,8 @@ SLICES = {
     "low": ["pressure_mpa=0.01"],  # the loosest points: sigma_c = 118 and 400 at p = 0.01
     "fall": ["sigma_c_mpa=118.0", "pressure_mpa=0.1", "pressure_mpa=1.0"],  # e_max(p)
     "rest": ["sigma_c_mpa=0.02297", "sigma_c_mpa=3.031"],  # dense point, stiffness pair
+    "p1": ["sigma_c_mpa=118.0", "pressure_mpa=1.0"],  # the plateau at the highest p
+    "dense": ["sigma_c_mpa=0.02297"],
     "all": [],
 }
 
@@ -75,7 +80,9 @@ SLICES = {
 #: every regime first, then the plateau's fall with p, then the dense point and the pair.
 QUEUES = {
     0: [("base", 1, "low"), ("mass_1e5", 1, "low"), ("mass_1e4", 1, "low"),
-        ("agitation_p0_10", 1, "low"), ("mass_1e5", 1, "fall"), ("mass_1e4", 1, "fall"),
+        ("agitation_p0_10", 1, "low"), ("agitation_p0_n2000", 1, "low"),
+        ("agitation_p0_n2000", 1, "p1"), ("agitation_p0_n2000", 1, "dense"),
+        ("mass_1e4", 1, "fall"), ("mass_1e5", 1, "fall"),
         ("mass_1e5", 1, "rest"), ("base", 1, "fall"), ("base", 1, "rest"),
         ("mass_1e4", 1, "rest"), ("mass_1e3", 1, "fall"), ("base", 2, "all")],
     1: [("agitation_3p0", 1, "low"), ("agitation_p0", 1, "low"), ("agitation_3p0", 1, "fall"),
