@@ -82,10 +82,11 @@ def measure(tree: Path, args: list[str], mode: str) -> float:
     return sum(rates)
 
 
-def lammps_rate() -> float:
+def lammps_rate(n: int = 2000, steps: int = 2000) -> float:
+    """M particle-steps/s of LAMMPS on the peers' scene of N = ``n``, one pinned core."""
     code = (f"import sys; sys.path.insert(0, {str(HERE)!r}); "
             "from peer_scene import lammps_available, run_lammps; lammps_available(); "
-            "print(2000 * 2000 / run_lammps(2000, 2000) / 1e6)")
+            f"print({n} * {steps} / run_lammps({n}, {steps}) / 1e6)")
     out = subprocess.run(["taskset", "-c", "0", sys.executable, "-c", code], check=True,
                          capture_output=True, text=True).stdout
     return float(out.split()[-1])
