@@ -15,8 +15,12 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-#: Initial kinetic pressure of the reference study: 1/57 of its lowest pressure (0.01 MPa).
+#: Initial kinetic pressure of the reference study as it states it: 1/57 of its lowest
+#: pressure p_0 = 0.01 MPa (its other reading, v_k = 1e-3 m/s, is 9e-10 MPa).
 REFERENCE_KINETIC_PRESSURE_MPA = 0.01 / 57.0
+#: The default: p_k = p_0, the agitation at which the particles aggregate before the walls
+#: arrive at the lowest pressure, the regime the reference describes (docs/regime.md).
+DEFAULT_KINETIC_PRESSURE_MPA = 0.01
 #: sigma_c / sigma_e above which the equilibrium overlap f_c/k_n exceeds 5 % of d.
 RIGID_LIMIT = 0.05
 #: Particle count of the reference study, whose walls weigh 96 m (SPEC section 1).
@@ -107,8 +111,9 @@ KEYS: dict[str, tuple[type | tuple[type, ...], Any, str]] = {
     "initial_void_ratio": ((int, float), 1.72, "initial void ratio e_i in [1.2, 20]"),
     "kinetic_pressure_mpa": (
         (int, float),
-        REFERENCE_KINETIC_PRESSURE_MPA,
-        "initial kinetic pressure p_k = rho phi_i v_k^2 [MPa] (>= 0); default p_0/57",
+        DEFAULT_KINETIC_PRESSURE_MPA,
+        "initial kinetic pressure p_k = rho phi_i v_k^2 [MPa] (>= 0); default p_0 = 0.01, "
+        "the regime map's choice (the reference states p_0/57)",
     ),
     "initial_speed_m_s": ((int, float), None,
                           "initial speed v_k [m/s] (>= 0), instead of kinetic_pressure_mpa"),
@@ -453,6 +458,8 @@ def default_text(key: str) -> str:
         return f"sqrt(0.2) = {_number(math.sqrt(0.2))}"
     if key == "kinetic_pressure_mpa" and default == REFERENCE_KINETIC_PRESSURE_MPA:
         return f"0.01/57 = {_number(default)}"
+    if key == "kinetic_pressure_mpa" and default == DEFAULT_KINETIC_PRESSURE_MPA:
+        return f"p_0 = {_number(default)}"
     if default is None:
         return "unset"
     if isinstance(default, bool):

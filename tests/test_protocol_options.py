@@ -68,9 +68,12 @@ def test_both_readings_of_the_initial_agitation():
     slow = Scene.from_dict({"initial_speed_m_s": 1e-3})
     assert slow.kinetic_pressure_mpa == pytest.approx(2500 * 1e-6 / 2.72 * 1e-6, rel=1e-12)
     assert slow.initial_speed_m_s == pytest.approx(1e-3, rel=1e-12)
+    # the stated reading p_0/57, and the default p_0 that the regime map chose
+    stated = Scene.from_dict({"kinetic_pressure_mpa": 0.01 / 57})
+    assert stated.initial_speed_m_s == pytest.approx(math.sqrt(0.01 / 57 * 1e6 * 2.72 / 2500))
     default = Scene.from_dict({})
-    assert default.kinetic_pressure_mpa == pytest.approx(0.01 / 57)
-    assert default.initial_speed_m_s == pytest.approx(math.sqrt(0.01 / 57 * 1e6 * 2.72 / 2500))
+    assert default.kinetic_pressure_mpa == pytest.approx(0.01)
+    assert default.initial_speed_m_s == pytest.approx(math.sqrt(0.01 * 1e6 * 2.72 / 2500))
     with pytest.raises(SceneError, match="not both"):
         Scene.from_dict({"initial_speed_m_s": 1e-3, "kinetic_pressure_mpa": 1e-4})
     with pytest.raises(SceneError, match="initial_speed_m_s"):

@@ -215,7 +215,7 @@ def test_help_is_wrapped_and_shows_readable_defaults(command, capsys, monkeypatc
         flat = " ".join(text.split())  # as read, whatever the wrapping
         assert "(default 0.2481, from restitution sqrt(0.2))" in flat
         assert "(default sqrt(0.2) = 0.4472)" in flat
-        assert "(default 0.01/57 = 0.0001754)" in flat
+        assert "(default p_0 = 0.01)" in flat
         assert "(default 2e-7)" in flat
 
 
