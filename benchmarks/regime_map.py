@@ -10,7 +10,7 @@ before seed 2.
     python benchmarks/regime_map.py run --worker 0 &    # one per core
     python benchmarks/regime_map.py run --worker 1 &
     python benchmarks/regime_map.py run --pieces mass_1e4:2:low agitation_p0:2   # more
-    python benchmarks/regime_map.py merge                 # data/regime_<name>.h5
+    python benchmarks/regime_map.py merge                 # optional: data/regime_<name>.h5
     python benchmarks/regime_map.py table [--measure bulk|window]
     python benchmarks/regime_map.py anatomy base agitation_3p0   # the figure
 
@@ -302,8 +302,11 @@ def anatomy(args) -> int:
                             ls=styles[k % len(styles)])
             axes[1, 2].plot(t, series["n_wall_contacts"], **kw)
             regime = attrs["wall_over_aggregation"]
-            print(f"{label}: e = {attrs['void_ratio']:.3f} (window mean "
-                  f"{attrs.get('void_ratio_window_mean', float('nan')):.3f}), "
+            from jaxcompact.measure import trailing_window
+
+            window, _ = trailing_window(series["step"], series["void_ratio"],
+                                        int(attrs["stationary_window"]))
+            print(f"{label}: e = {attrs['void_ratio']:.3f} (window mean {window:.3f}), "
                   f"{attrs['steps']} steps ({attrs['stop_reason']}), t_w/t_agg = {regime:.2f}")
     titles = ["void ratio e", "Z", "kinetic energy / (f_c d)",
               "adhesion energy f_c sum(overlaps) / (f_c d)",
