@@ -399,9 +399,11 @@ def _read_campaigns(args) -> dict:
 
 
 def _analyse(args, runs: dict):
+    from .scaling import analyse, campaign_table
+
+    campaign_table(runs, measure=args.measure)  # bad input is one line, before any progress
     print(f"fitting the joint model to {len(runs)} runs ({args.bootstrap} bootstrap "
           "resamples) ...", file=sys.stderr, flush=True)
-    from .scaling import analyse
 
     return analyse(runs, p_ref_mpa=args.p_ref, include_unconverged=args.include_unconverged,
                    bootstrap=args.bootstrap, level=args.level, measure=args.measure,

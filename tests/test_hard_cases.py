@@ -26,8 +26,11 @@ def run(keys):
     # with m_w/m = 96) the soft corner sigma_c/sigma_e = 0.8 outruns the widest skin at
     # p = 0.01 and 1 MPa and fails with that reason, as it did at N = 500 in the first
     # campaign; it is outside the rigid-particle range either way.
+    # And the agitation they were measured with (p_0/57): at the default p_0 the soft
+    # corner at N = 30 collapses past e = 0 (overlaps beyond the rigid range it is warned
+    # about), which says nothing about the engine's sanity.
     walls = dict(wall_adhesion=True, wall_friction=keys.get("friction", 0.4),
-                 wall_mass_rule="ratio")
+                 wall_mass_rule="ratio", kinetic_pressure_mpa=0.01 / 57)
     scene = Scene.from_dict(dict(n_particles=N, seed=2, max_steps=STEPS, series_every=1000,
                                  **walls, **keys))
     return scene, Compaction(scene).run()

@@ -25,12 +25,12 @@ def packed():
     from a contact network (reduced configuration) rather than from a loose gas."""
     from jaxcompact.simulation import Compaction
 
-    # The walls of the first campaign (adhesive, frictional, m_w/m = 96): this packing's
-    # contact network holds over the horizon with them.
+    # The walls and agitation of the first campaign (adhesive, frictional, m_w/m = 96,
+    # p_k = p_0/57): this packing's contact network holds over the horizon with them.
     scene = Scene.from_dict({"n_particles": 24, "sigma_c_mpa": 20.0, "pressure_mpa": 1.0,
                              "seed": 4, "stop_ratio": 0.0, "max_steps": 3000,
                              "wall_adhesion": True, "wall_friction": 0.4,
-                             "wall_mass_rule": "ratio"})
+                             "wall_mass_rule": "ratio", "kinetic_pressure_mpa": 0.01 / 57})
     sim = Compaction(scene)
     sim.advance_steps(3000)
     state = sim.state

@@ -644,7 +644,7 @@ def test_show_gives_a_column_to_each_key_that_varies(tmp_path, capsys):
     assert main(["show", str(tmp_path / "w.h5")]) == 0
     lines = capsys.readouterr().out.splitlines()
     header = lines[0].split()
-    assert header[:5] == ["run_id", "sigma_c", "p", "sigma_e", "wall_mass_ratio"]
+    assert header[:5] == ["run_id", "sigma_c", "p", "sigma_e", "m_w/m"]
     assert [line.split()[4] for line in lines[1:3]] == ["24", "384"]  # sorted by it
     assert "seed" not in header  # the same in both runs
 
