@@ -12,10 +12,9 @@ import shutil
 import sys
 import textwrap
 import time
-import tomllib
 from pathlib import Path
 
-from .scene import KEYS, InputError, SceneError, key_help, load_scene, parse_value
+from .scene import KEYS, InputError, SceneError, key_help, load_scene, parse_value, read_toml
 
 #: As near the process start as this module can see (the interpreter and the light
 #: imports above come before it): the origin of ``run --profile``.
@@ -124,15 +123,7 @@ class _Timer:
 def _check_toml(name: str, what: str = "sweep file") -> None:
     """A missing or broken TOML file is refused before JAX loads (in a fraction of a
     second); the full check of its tables and scenes follows."""
-    source = f"{what} {name}"
-    try:
-        tomllib.loads(Path(name).read_text())
-    except FileNotFoundError:
-        raise InputError(source, "does not exist") from None
-    except IsADirectoryError:
-        raise InputError(source, "is a directory, not a TOML file") from None
-    except tomllib.TOMLDecodeError as err:
-        raise InputError(source, f"not valid TOML: {err}") from None
+    read_toml(name, what)
 
 
 def cmd_run(args) -> int:

@@ -414,19 +414,26 @@ def parse_value(text: str) -> Any:
         return text
 
 
+def read_toml(path: str | Path, what: str) -> tuple[str, dict[str, Any]]:
+    """The text and the tables of a TOML file; a missing, non-file or broken one is an
+    InputError naming ``what`` (e.g. "scene file") and the path."""
+    source = f"{what} {path}"
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+        return text, tomllib.loads(text)
+    except FileNotFoundError:
+        raise InputError(source, "does not exist") from None
+    except IsADirectoryError:
+        raise InputError(source, "is a directory, not a TOML file") from None
+    except tomllib.TOMLDecodeError as err:
+        raise InputError(source, f"not valid TOML: {err}") from None
+
+
 def load_scene(path: str | Path | None, overrides: dict[str, Any] | None = None) -> Scene:
     """Read a scene TOML file (keys at top level or under ``[scene]``) and validate it."""
     values: dict[str, Any] = {}
     if path is not None:
-        try:
-            with open(path, "rb") as fh:
-                data = tomllib.load(fh)
-        except FileNotFoundError:
-            raise InputError(f"scene file {path}", "does not exist") from None
-        except IsADirectoryError:
-            raise InputError(f"scene file {path}", "is a directory, not a TOML file") from None
-        except tomllib.TOMLDecodeError as err:
-            raise InputError(f"scene file {path}", f"not valid TOML: {err}") from None
+        _, data = read_toml(path, "scene file")
         values = dict(data.get("scene", data))
         if "scene" in data and len(data) > 1:
             extra = sorted(set(data) - {"scene"})

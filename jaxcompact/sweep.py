@@ -30,7 +30,6 @@ import os
 import sys
 import tempfile
 import time
-import tomllib
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -39,7 +38,7 @@ import jax
 
 from .batch import Batch, shape_key
 from .integrate import TRACES
-from .scene import KEYS, InputError, Scene, SceneError, suggest, unknown_key
+from .scene import KEYS, InputError, Scene, SceneError, read_toml, suggest, unknown_key
 from .store import CampaignStore, run_id
 from .workers import SINGLE_THREAD_XLA, WORKER_BATCH, run_processes
 
@@ -59,15 +58,7 @@ def load_sweep(path: str | Path, overrides: dict[str, Any] | None = None) -> Cam
     """Read and validate a sweep file; every scene is checked before anything runs."""
     path = Path(path)
     source = f"sweep file {path}"
-    try:
-        text = path.read_text()
-        data = tomllib.loads(text)
-    except FileNotFoundError:
-        raise InputError(source, "does not exist") from None
-    except IsADirectoryError:
-        raise InputError(source, "is a directory, not a TOML file") from None
-    except tomllib.TOMLDecodeError as err:
-        raise InputError(source, f"not valid TOML: {err}") from None
+    text, data = read_toml(path, "sweep file")
     tables = ("scene", "grid", "point")
     extra = sorted(set(data) - set(tables))
     if extra:
