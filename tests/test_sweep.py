@@ -362,18 +362,19 @@ def _same_runs(a: dict, b: dict) -> None:
                 assert np.array_equal(value, b[rid][group][key], equal_nan=True), (rid, key)
 
 
-def test_default_sweep_runs_on_worker_processes_as_one_process_at_batch_1(tmp_path):
+def test_default_sweep_runs_on_worker_processes_as_one_process_at_batch_1(tmp_path,
+                                                                         monkeypatch):
     """With no executor, batch or workers given, a CPU sweep runs one pinned single-threaded
     worker process per core (two here, one per run), each run alone: the stored runs are
-    those of --batch 1 in one process, bit for bit."""
-    import jax
-
+    those of --batch 1 in one process, bit for bit.  The backend is taken as a CPU's
+    whatever this machine has (the workers run on the CPU in any case), so the test runs
+    everywhere."""
+    from jaxcompact import sweep as sweep_module
     from jaxcompact.store import read_runs
     from jaxcompact.sweep import load_sweep, run_campaign
     from jaxcompact.workers import cores
 
-    if jax.default_backend() != "cpu":
-        pytest.skip("the default executor is the in-process batch on this backend")
+    monkeypatch.setattr(sweep_module.jax, "default_backend", lambda: "cpu")
     sweep = tmp_path / "default.toml"
     sweep.write_text(SHORT)
     campaign = load_sweep(sweep)
