@@ -386,12 +386,14 @@ def physics_words(physics) -> str:
     else:
         parts.append("no adhesion")
     if physics.damping:
-        parts.append("damping at the " + ("predicted end-of-step" if physics.predicted_damping
-                                          else "half-step") + " velocity"
-                     + (", normal force clamped at zero" if getattr(physics, "clamp", False)
-                        else ""))
+        velocity = ("contact's own (implicit)" if physics.implicit_damping
+                    else "predicted end-of-step" if physics.predicted_damping else "half-step")
+        parts.append(f"damping at the {velocity} velocity"
+                     + (", normal force clamped at zero" if physics.clamp else ""))
     else:
         parts.append("no damping")
+    if physics.resolved:
+        parts.append("contact onset and release resolved inside the step")
     parts.append("pressure-driven walls" if physics.moving_walls else "fixed walls")
     parts.append("wall friction" if physics.wall_friction else "frictionless walls")
     if physics.pair_float32:
