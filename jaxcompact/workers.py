@@ -45,6 +45,9 @@ _START = ("import os, sys; os.sched_setaffinity(0, {int(sys.argv[1])}); "
           "from jaxcompact.workers import serve; serve(int(sys.argv[2]))")
 _PACKAGE_PARENT = str(Path(__file__).resolve().parent.parent)
 
+#: Fresh workers started on one core after its worker died, before the core is left idle.
+MAX_RESTARTS = 3
+
 
 def cores() -> list[int]:
     """The cores this process may run on (its affinity mask, not the machine's count)."""
@@ -131,7 +134,9 @@ def run_processes(scenes, keep: Callable, progress, workers: int | None,
     """Run ``scenes`` on per-core workers (in the given order, each to the next free
     worker), handing each finished result to ``keep`` in this process; returns the
     compilations the workers made.  Runs not finished (past ``deadline``, or on a worker
-    that died) stay pending."""
+    that died) stay pending.  A worker that dies (killed, out of memory) is replaced on its
+    core by a fresh one, at most MAX_RESTARTS times per core, so that one lost process does
+    not halve the rest of a campaign."""
     if not scenes:
         return 0
     allowed = cores()
@@ -141,6 +146,7 @@ def run_processes(scenes, keep: Callable, progress, workers: int | None,
     log(f"{count} worker process(es), one thread each, on core(s) "
         f"{', '.join(str(w.core) for w in pool)}, batch of {WORKER_BATCH}")
     finished_steps = 0
+    restarts: dict[int, int] = {}
 
     def next_run(worker: Worker) -> None:
         worker.scene, worker.steps = None, 0
@@ -159,11 +165,18 @@ def run_processes(scenes, keep: Callable, progress, workers: int | None,
                 worker = busy[conn]
                 try:
                     message = conn.recv()
-                except EOFError:
+                except (EOFError, OSError):  # a killed worker's pipe may also be reset
                     code = worker.proc.wait()
-                    log(f"worker on core {worker.core} ended (exit code {code}) during a "
-                        f"run of N = {worker.scene.n_particles}: it stays pending")
+                    note = (f"worker on core {worker.core} ended (exit code {code}) during a "
+                            f"run of N = {worker.scene.n_particles}: it stays pending")
                     worker.scene, worker.steps = None, 0
+                    restarts[worker.core] = restarts.get(worker.core, 0) + 1
+                    if pending and restarts[worker.core] <= MAX_RESTARTS:
+                        fresh = Worker(worker.core)
+                        pool[pool.index(worker)] = fresh
+                        note += f"; a fresh worker takes its core (restart {restarts[fresh.core]})"
+                        next_run(fresh)
+                    log(note)
                     continue
                 if message[0] == "steps":
                     worker.steps = message[1]

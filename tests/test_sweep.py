@@ -392,6 +392,47 @@ def test_default_sweep_runs_on_worker_processes_as_one_process_at_batch_1(tmp_pa
     _same_runs(read_runs(tmp_path / "default.h5"), read_runs(tmp_path / "one.h5"))
 
 
+def test_a_worker_that_dies_is_replaced_and_its_run_stays_pending(tmp_path):
+    """A worker killed mid-run (as the kernel's out-of-memory killer would) leaves its run
+    pending, and a fresh worker on the same core runs the rest of the campaign."""
+    import io
+    import threading
+
+    from jaxcompact.sweep import SweepProgress
+    from jaxcompact.workers import cores, run_processes
+
+    scenes = campaign_scenes()
+    kept, logged = [], []
+    killed = threading.Event()
+
+    def log(line):
+        logged.append(line)
+
+    def kill_first_worker():
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            workers = _children(os.getpid())
+            if workers:
+                time.sleep(2.0)  # it has its first scene by now, and is running it
+                os.kill(workers[0], signal.SIGKILL)
+                killed.set()
+                return
+            time.sleep(0.05)
+
+    thread = threading.Thread(target=kill_first_worker, daemon=True)
+    thread.start()
+    progress = SweepProgress(len(scenes), 0, stream=io.StringIO(), interval=0.5)
+    run_processes(scenes, kept.append, progress, 1, None, log)
+    thread.join()
+    assert killed.is_set()
+    died = [line for line in logged if "ended (exit code -9)" in line]
+    assert len(died) == 1 and "a fresh worker takes its core (restart 1)" in died[0], logged
+    assert f"on core(s) {cores()[0]}" in logged[0]
+    # The killed run is the first scene; the fresh worker ran the other two.
+    assert sorted(r.scene.seed for r in kept) == [1, 2]
+    assert not _children(os.getpid())
+
+
 def test_options_override_the_default_executor(monkeypatch):
     from jaxcompact import sweep
 
@@ -415,6 +456,22 @@ def test_options_override_the_default_executor(monkeypatch):
         with pytest.raises(InputError) as err:
             choose(**bad)
         assert err.value.source == option
+
+
+def test_the_log_names_every_physics_switch_that_differs_from_the_default():
+    from jaxcompact.contact import Physics
+    from jaxcompact.sweep import physics_words
+
+    def words(**keys):
+        return physics_words(Physics.for_scene(Scene.from_dict({**BASE, **keys})))
+
+    plain = words()
+    for keys, phrase in ((dict(normal_clamp=True), "clamped at zero"),
+                         (dict(contact_timing="resolved"), "resolved inside the step"),
+                         (dict(damping_velocity="implicit"), "implicit"),
+                         (dict(damping_velocity="half_step"), "half-step"),
+                         (dict(dtype="mixed"), "mixed precision")):
+        assert phrase not in plain and phrase in words(**keys), keys
 
 
 def test_sweep_says_when_no_run_converged(tmp_path, capsys):
