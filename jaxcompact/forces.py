@@ -72,17 +72,19 @@ def _apply_law(gap, normal, v_rel, history, params: ContactParams, *, friction: 
     return _per_particle(force), torque, f_n, history, jnp.sum(energy)
 
 
-def pair_geometry(positions, idx):
+def pair_geometry(positions, idx, own=None):
     """Gap (M, N), unit normal i -> j (3-tuple of (M, N)), partner index and validity mask.
 
     ``idx`` is jax-md's Dense list (N, M); slot s of particle i is element [s, i] here.
+    ``own`` (R, 3), if given, are the positions of the particles of ``idx``'s R rows (a
+    block of rows of the whole list); the partners are looked up in ``positions``.
     """
     n = positions.shape[0]
     slots = idx.T
     valid = slots < n
     partner = jnp.where(valid, slots, 0)
-    columns = positions.T
-    others = _gather(columns, partner)
+    columns = positions.T if own is None else own.T
+    others = _gather(positions.T, partner)
     separation = tuple(others[k] - columns[k][None, :] for k in range(3))
     distance_sq = dot(separation, separation)
     inverse = safe_rsqrt(distance_sq)
@@ -92,14 +94,16 @@ def pair_geometry(positions, idx):
     return gap, normal, partner, valid
 
 
-def _pair_relative_velocity(velocities, spins, partner, normal, spinning: bool):
-    """Velocity of i's contact point relative to its partner's, 3-tuple of (M, N)."""
-    v_cols = velocities.T
-    v_partner = _gather(v_cols, partner)
+def _pair_relative_velocity(velocities, spins, partner, normal, spinning: bool,
+                            own_velocities=None, own_spins=None):
+    """Velocity of i's contact point relative to its partner's, 3-tuple of (M, N); the
+    ``own_`` arrays are those of the rows' particles when the rows are a block."""
+    v_cols = (velocities if own_velocities is None else own_velocities).T
+    v_partner = _gather(velocities.T, partner)
     v_rel = tuple(v_cols[k][None, :] - v_partner[k] for k in range(3))
     if spinning:
-        w_cols = spins.T
-        w_partner = _gather(w_cols, partner)
+        w_cols = (spins if own_spins is None else own_spins).T
+        w_partner = _gather(spins.T, partner)
         spin_sum = tuple(w_cols[k][None, :] + w_partner[k] for k in range(3))
         v_rel = add(v_rel, scale(cross(spin_sum, normal), 0.5))
     return v_rel
@@ -120,30 +124,42 @@ def pair_forces(positions, velocities, spins, idx, history, params, physics: Phy
     N = 500 a step costs 0.70-0.75 of float64's in a batch of 8, about 0.9 for a run alone
     (README, Performance).
     """
-    gap, normal, partner, _ = pair_geometry(positions, idx)
     law = contact_params(params)
     if physics.pair_float32:
         low = jnp.float32
-        gap, normal = gap.astype(low), tuple(c.astype(low) for c in normal)
         velocities, spins = velocities.astype(low), spins.astype(low)
         predicted = None if predicted is None else predicted.astype(low)
         law = ContactParams(*(jnp.asarray(x, low) for x in law))
-    v_rel = _pair_relative_velocity(velocities, spins, partner, normal, physics.friction)
+    force, torque, history, energy = _pair_rows(
+        positions, velocities, spins, predicted, None, idx, history, law, physics)
+    energy = 0.5 * energy
+    if physics.pair_float32:
+        dt = positions.dtype
+        force, energy = force.astype(dt), energy.astype(dt)
+        torque = None if torque is None else torque.astype(dt)
+    return force, torque, history, energy
+
+
+def _pair_rows(positions, velocities, spins, predicted, own, idx, history, law,
+               physics: Physics):
+    """The pair law on the rows of ``idx``; ``own`` = (positions, velocities, spins,
+    predicted) of those rows' particles, or None when the rows are the whole list."""
+    x_own, v_own, w_own, p_own = (None,) * 4 if own is None else own
+    gap, normal, partner, _ = pair_geometry(positions, idx, x_own)
+    if physics.pair_float32:
+        gap, normal = gap.astype(jnp.float32), tuple(c.astype(jnp.float32) for c in normal)
+    v_rel = _pair_relative_velocity(velocities, spins, partner, normal, physics.friction,
+                                    v_own, w_own)
     gap_rate = None
     if physics.damping and predicted is not None:
-        v_cols = predicted.T
-        v_partner = _gather(v_cols, partner)
+        v_cols = (predicted if p_own is None else p_own).T
+        v_partner = _gather(predicted.T, partner)
         gap_rate = -dot(tuple(v_cols[k][None, :] - v_partner[k] for k in range(3)), normal)
     force, torque, _, history, energy = _apply_law(
         gap, normal, v_rel, history, law, friction=physics.friction,
         adhesion=physics.adhesion, damping=physics.damping, gap_rate=gap_rate,
         clamp=physics.clamp, resolved=physics.resolved, implicit=physics.implicit_damping,
         kappa=2.0)  # two unit masses
-    energy = 0.5 * energy
-    if physics.pair_float32:
-        dt = positions.dtype
-        force, energy = force.astype(dt), energy.astype(dt)
-        torque = None if torque is None else torque.astype(dt)
     return force, torque, history, energy
 
 
