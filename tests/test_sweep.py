@@ -392,45 +392,40 @@ def test_default_sweep_runs_on_worker_processes_as_one_process_at_batch_1(tmp_pa
     _same_runs(read_runs(tmp_path / "default.h5"), read_runs(tmp_path / "one.h5"))
 
 
-def test_a_worker_that_dies_is_replaced_and_its_run_stays_pending(tmp_path):
+def test_a_worker_that_dies_is_replaced_and_its_run_stays_pending():
     """A worker killed mid-run (as the kernel's out-of-memory killer would) leaves its run
     pending, and a fresh worker on the same core runs the rest of the campaign."""
     import io
-    import threading
 
     from jaxcompact.sweep import SweepProgress
     from jaxcompact.workers import cores, run_processes
 
-    scenes = campaign_scenes()
-    kept, logged = [], []
-    killed = threading.Event()
+    # The first run is long, so that it is still running when its worker is killed, as
+    # soon as the worker has reported its first chunk's steps.
+    long_run = Scene.from_dict({**BASE, "sigma_c_mpa": 1.0, "pressure_mpa": 0.1, "seed": 0,
+                                "max_steps": 100000, "stop_ratio": 0.0})
+    scenes = [long_run] + campaign_scenes()[1:]
+    kept, logged, killed = [], [], []
 
-    def log(line):
-        logged.append(line)
-
-    def kill_first_worker():
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            workers = _children(os.getpid())
-            if workers:
-                time.sleep(2.0)  # it has its first scene by now, and is running it
+    class KillingProgress(SweepProgress):
+        def show(self, final=False):
+            if self.particle_steps > 0 and not killed:
+                workers = [pid for pid in _children(os.getpid())
+                           if b"workers import serve" in Path(f"/proc/{pid}/cmdline").read_bytes()]
+                assert len(workers) == 1
                 os.kill(workers[0], signal.SIGKILL)
-                killed.set()
-                return
-            time.sleep(0.05)
+                killed.append(workers[0])
+            super().show(final)
 
-    thread = threading.Thread(target=kill_first_worker, daemon=True)
-    thread.start()
-    progress = SweepProgress(len(scenes), 0, stream=io.StringIO(), interval=0.5)
-    run_processes(scenes, kept.append, progress, 1, None, log)
-    thread.join()
-    assert killed.is_set()
+    progress = KillingProgress(len(scenes), 0, stream=io.StringIO(), interval=0.0)
+    run_processes(scenes, kept.append, progress, 1, None, logged.append)
+    assert killed
     died = [line for line in logged if "ended (exit code -9)" in line]
     assert len(died) == 1 and "a fresh worker takes its core (restart 1)" in died[0], logged
     assert f"on core(s) {cores()[0]}" in logged[0]
-    # The killed run is the first scene; the fresh worker ran the other two.
+    # The killed run stays pending; the fresh worker ran the other two.
     assert sorted(r.scene.seed for r in kept) == [1, 2]
-    assert not _children(os.getpid())
+    assert not any(map(_alive, _children(os.getpid())))
 
 
 def test_options_override_the_default_executor(monkeypatch):
