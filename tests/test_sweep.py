@@ -410,8 +410,7 @@ def test_a_worker_that_dies_is_replaced_and_its_run_stays_pending():
     class KillingProgress(SweepProgress):
         def show(self, final=False):
             if self.particle_steps > 0 and not killed:
-                workers = [pid for pid in _children(os.getpid())
-                           if b"workers import serve" in Path(f"/proc/{pid}/cmdline").read_bytes()]
+                workers = _worker_children()
                 assert len(workers) == 1
                 os.kill(workers[0], signal.SIGKILL)
                 killed.append(workers[0])
@@ -425,7 +424,19 @@ def test_a_worker_that_dies_is_replaced_and_its_run_stays_pending():
     assert f"on core(s) {cores()[0]}" in logged[0]
     # The killed run stays pending; the fresh worker ran the other two.
     assert sorted(r.scene.seed for r in kept) == [1, 2]
-    assert not any(map(_alive, _children(os.getpid())))
+    assert not any(map(_alive, _worker_children()))
+
+
+def _worker_children() -> list[int]:
+    """This process's campaign workers (other tests may leave, e.g., a Dask process)."""
+    found = []
+    for pid in _children(os.getpid()):
+        try:
+            if b"workers import serve" in Path(f"/proc/{pid}/cmdline").read_bytes():
+                found.append(pid)
+        except OSError:
+            pass
+    return found
 
 
 def test_options_override_the_default_executor(monkeypatch):
