@@ -8,6 +8,8 @@ that scatter of the reference's mean (the larger of the two settings' standard e
 the mean, times two).  The speed is the total steps and wall time to the stop.
 
     python benchmarks/dt_choice.py run [--settings dt005 dt01 ...] [--seeds 1 2 3]
+    python benchmarks/dt_choice.py run --cpu 0 --settings dt005 &    # or a queue per core
+    python benchmarks/dt_choice.py run --cpu 1 --settings dt01 dt01_resolved dt02_resolved &
     python benchmarks/dt_choice.py table
 
 `run` is resumable (each store is a campaign file) and uses the default sweep (one pinned
@@ -72,6 +74,8 @@ def run(args) -> int:
                        "--out", str(store(name)), "--only", f"seed={seed}"]
             for item in SETTINGS[name][1]:
                 command += ["--set", item]
+            if args.cpu is not None:  # one queue per core: no core idles at a sweep's tail
+                command = ["taskset", "-c", str(args.cpu)] + command + ["--workers", "1"]
             print(" ".join(command), flush=True)
             code = subprocess.call(command)
             if code not in (0, 1):
@@ -171,6 +175,9 @@ def main() -> int:
     p_run = sub.add_parser("run", help="run (or resume) the settings' stores")
     p_run.add_argument("--settings", nargs="+", default=DEFAULT_RUN, choices=list(SETTINGS))
     p_run.add_argument("--seeds", nargs="+", type=int, default=[1, 2, 3])
+    p_run.add_argument("--cpu", type=int, default=None,
+                       help="run this queue as one worker on this core (start one queue "
+                            "per core, with different settings)")
     sub.add_parser("table", help="the speed-against-error table")
     args = parser.parse_args()
     return run(args) if args.command == "run" else table(args)
