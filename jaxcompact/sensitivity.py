@@ -9,10 +9,11 @@ of about sqrt(K) steps and each block is recomputed in the backward pass, so mem
 as sqrt(K) carries instead of K.
 
 Parameters are physical: the derivative with respect to ln sigma_e holds sigma_c, p, the
-kinetic pressure and the initial physical positions and velocities fixed.  In reduced
-units (k_n = 1) that is f_c = sigma_c/sigma_e, p/sigma_e and initial velocities scaled as
-sigma_e^(-1/2), at a fixed number of steps of fixed reduced dt, i.e. exactly what the
-finite difference of two ``jaxcompact run``s with ``max_steps = K, stop_ratio = 0`` gives.
+kinetic pressure and the initial physical positions, velocities and spins fixed.  In
+reduced units (k_n = 1) that is f_c = sigma_c/sigma_e, p/sigma_e and initial velocities and
+spins scaled as sigma_e^(-1/2), at a fixed number of steps of fixed reduced dt, i.e. exactly
+what the finite difference of two ``jaxcompact run``s with ``max_steps = K, stop_ratio = 0``
+gives.
 
 Pathwise derivatives of a long compaction are not meaningful (contact switching and
 chaos): see docs/sensitivity.md for the measured horizon and the ensemble estimator.
@@ -119,11 +120,7 @@ class Differentiable:
     def _initial(self, log_scales):
         """State and params with (sigma_c, p, sigma_e) multiplied by exp(log_scales)."""
         c = self.compaction
-        sc, sp, se = (jnp.exp(x) for x in log_scales)
-        params = c.params._replace(fc=c.params.fc * sc / se,
-                                   pressure=c.params.pressure * sp / se)
-        state = c.state._replace(velocities=c.state.velocities * se ** -0.5)
-        state = compute_forces(state, c.neighbors.idx, params, c.physics)
+        state, params = held(c.state, c.neighbors, c.params, c.physics, log_scales)
         state = state._replace(kinetic=kinetic_energy(state, params, c.physics),
                                rotational=rotational_energy(state, c.physics))
         return state, params
@@ -131,49 +128,85 @@ class Differentiable:
     def final(self, log_scales, remat: bool = False, trajectory: bool = False):
         """(final state, overflow, too_fast, rebuilds) after ``steps`` steps; with
         ``trajectory`` also the void ratio after every step, shape (steps,)."""
-        jax = self.jax
         c = self.compaction
-        physics, skin = c.physics, c.skin
         state, params = self._initial(log_scales)
+        return advance_path(state, c.neighbors, params, c.physics, c.skin, self.steps,
+                            remat=remat, trajectory=trajectory, block=self.block)
 
-        def one(carry, _):
-            s, nbrs, overflow, too_fast, rebuilds = carry
-            need = next_drift_exceeds(s, params, physics, 0.5 * skin)
 
-            def fresh(args):
-                t, n = args
-                t, n, failed = rebuild(t, n, skin)
-                return t, n, failed
+def held(state, neighbors, params, physics, log_scales):
+    """A state and its params with (sigma_c, p, sigma_e) multiplied by exp(log_scales), the
+    physical state held: reduced velocities, spins and wall velocities scale as
+    sigma_e^(-1/2); the stored forces and the springs' last increments move by their
+    change with the parameters.  At log_scales = 0 it is the state itself, so the
+    differentiated path is the production run's (evaluating the forces afresh would
+    advance the springs a second time)."""
+    sc, sp, se = (jnp.exp(x) for x in log_scales)
+    moved = params._replace(fc=params.fc * sc / se, pressure=params.pressure * sp / se)
+    scaled = state._replace(velocities=state.velocities * se ** -0.5,
+                            spins=state.spins * se ** -0.5,
+                            wall_velocities=state.wall_velocities * se ** -0.5)
+    now = compute_forces(scaled, neighbors.idx, moved, physics)
+    then = compute_forces(state, neighbors.idx, params, physics)
 
-            s, nbrs, failed = lax.cond(need, fresh, lambda a: (a[0], a[1], jnp.asarray(False)),
-                                       (s, nbrs))
-            too_fast = too_fast | (need & next_drift_exceeds(s, params, physics, 0.5 * skin))
-            s = step(s, nbrs.idx, params, physics)
-            out = void_ratio_of(s, s.positions.shape[0]) if trajectory else None
-            return (s, nbrs, overflow | failed, too_fast, rebuilds + need.astype(jnp.int32)), out
+    def shifted(a, b, c):
+        return None if a is None else a + b - c
 
-        body = jax.checkpoint(one) if remat else one
+    scaled = scaled._replace(
+        forces=shifted(state.forces, now.forces, then.forces),
+        torques=shifted(state.torques, now.torques, then.torques),
+        wall_forces=shifted(state.wall_forces, now.wall_forces, then.wall_forces),
+        history=shifted(state.history, now.history, then.history),
+        wall_history=shifted(state.wall_history, now.wall_history, then.wall_history))
+    return scaled, moved
 
-        def run(carry, length):
-            return lax.scan(body, carry, None, length=length)[0]
 
-        carry = (state, c.neighbors, jnp.asarray(False), jnp.asarray(False),
-                 jnp.asarray(0, jnp.int32))
-        if trajectory:
-            carry, history = lax.scan(body, carry, None, length=self.steps)
-            s, _, overflow, too_fast, rebuilds = carry
-            return s, overflow, too_fast, rebuilds, history
-        if not remat:
-            carry = run(carry, self.steps)
-        else:
-            blocks, rest = divmod(self.steps, self.block)
-            block_fn = jax.checkpoint(lambda cr: run(cr, self.block))
-            carry = lax.scan(lambda cr, _: (block_fn(cr), None), carry, None,
-                             length=blocks)[0]
-            if rest:
-                carry = jax.checkpoint(lambda cr: run(cr, rest))(carry)
+def advance_path(state, neighbors, params, physics, skin: float, steps: int,
+                 remat: bool = False, trajectory: bool = False, block: int | None = None):
+    """``steps`` steps of the production integrator as a differentiable ``lax.scan``, the
+    neighbour list rebuilt inside it with the production skin test.  Returns (final state,
+    overflow, too_fast, rebuilds), and with ``trajectory`` the void ratio after every step.
+    ``remat`` checkpoints every step and blocks of ``block`` steps (reverse mode)."""
+
+    def one(carry, _):
+        s, nbrs, overflow, too_fast, rebuilds = carry
+        need = next_drift_exceeds(s, params, physics, 0.5 * skin)
+
+        def fresh(args):
+            t, n = args
+            t, n, failed = rebuild(t, n, skin)
+            return t, n, failed
+
+        s, nbrs, failed = lax.cond(need, fresh, lambda a: (a[0], a[1], jnp.asarray(False)),
+                                   (s, nbrs))
+        too_fast = too_fast | (need & next_drift_exceeds(s, params, physics, 0.5 * skin))
+        s = step(s, nbrs.idx, params, physics)
+        out = void_ratio_of(s, s.positions.shape[0]) if trajectory else None
+        return (s, nbrs, overflow | failed, too_fast, rebuilds + need.astype(jnp.int32)), out
+
+    body = jax.checkpoint(one) if remat else one
+
+    def run(carry, length):
+        return lax.scan(body, carry, None, length=length)[0]
+
+    carry = (state, neighbors, jnp.asarray(False), jnp.asarray(False),
+             jnp.asarray(0, jnp.int32))
+    if trajectory:
+        carry, history = lax.scan(body, carry, None, length=steps)
         s, _, overflow, too_fast, rebuilds = carry
-        return s, overflow, too_fast, rebuilds
+        return s, overflow, too_fast, rebuilds, history
+    if not remat:
+        carry = run(carry, steps)
+    else:
+        block = block or max(1, math.isqrt(steps))
+        blocks, rest = divmod(steps, block)
+        block_fn = jax.checkpoint(lambda cr: run(cr, block))
+        carry = lax.scan(lambda cr, _: (block_fn(cr), None), carry, None,
+                         length=blocks)[0]
+        if rest:
+            carry = jax.checkpoint(lambda cr: run(cr, rest))(carry)
+    s, _, overflow, too_fast, rebuilds = carry
+    return s, overflow, too_fast, rebuilds
 
 
 def _observables(state, n):
@@ -325,3 +358,116 @@ def ensemble_slope(scene: Scene, wrt: str, h: float = 0.1, seeds: int = 8,
                          float(arr.mean()), float(arr.std(ddof=1) / math.sqrt(len(arr))),
                          float(np.mean([r.scalars["void_ratio"] for r in results.values()])),
                          int(sum(bool(r.scalars["converged"]) for r in results.values())))
+
+
+@dataclasses.dataclass
+class WindowedSlope:
+    wrt: str
+    window: int
+    steps: list[int]           # the step at the end of each window
+    increments: list[float]    # per window: d e(window's end) / d ln(param), state held
+    cumulative: list[float]    # their running sum
+    slope: float               # the sum over the whole compaction
+    void_ratio: float
+    stop_reason: str
+    forward_s: float
+    derivative_s: float
+
+    def to_json(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def windowed_slope(scene: Scene, wrt: str = "sigma_e", window: int = 200,
+                   progress: Callable[[dict[str, Any]], None] | None = None,
+                   configuration=None) -> WindowedSlope:
+    """A pathwise estimator for a whole compaction: the run is cut into windows shorter
+    than the derivative's horizon; at each window's start the tangent is reset (the state
+    held at its physical value: reduced velocities, spins and wall velocities scaled as
+    sigma_e^(-1/2), the stored forces moved by their change with the parameter), one jvp
+    gives the derivative of the void ratio at the window's end,
+    and the sum over windows is the estimate.  The run itself is the production run to its
+    stop rule (energy, stationarity or max_steps), in steps of ``window``, from the scene's
+    packing or ``configuration`` (reduced units).
+
+    What it leaves out is the dependence of each window's starting state on the parameter
+    (that is what makes the full pathwise derivative chaotic); docs/sensitivity.md measures
+    whether what is left is the campaign's slope.
+    """
+    from .system import stationary
+
+    if wrt not in PARAMETERS:
+        raise InputError("--wrt", f"must be one of {', '.join(PARAMETERS)}, got {wrt!r}")
+    if window < 1:
+        raise InputError("window", f"must be >= 1, got {window}")
+    if wrt == "sigma_c" and scene.sigma_c_mpa == 0:
+        raise InputError("--wrt", "sigma_c = 0 has no logarithm (adhesion is switched off)")
+    sim = Compaction(scene, configuration=configuration, capacity_multiplier=2.0)
+    n = scene.n_particles
+    index = PARAMETERS.index(wrt)
+    dtype = sim.dtype
+    compiled: dict[float, Callable] = {}
+
+    def make(skin: float):
+        physics = sim.physics
+
+        def increment(x, state, neighbors, params):
+            scales = jnp.zeros(3, dtype).at[index].set(x)
+            scaled, moved = held(state, neighbors, params, physics, scales)
+            s, overflow, _, _ = advance_path(scaled, neighbors, moved, physics, skin, window)
+            return void_ratio_of(s, n), overflow.astype(dtype)
+
+        def tangent(state, neighbors, params):
+            x0 = jnp.zeros((), dtype)
+            (_, overflow), (d, _) = jax.jvp(
+                lambda x: increment(x, state, neighbors, params), (x0,), (jnp.ones_like(x0),))
+            return d, overflow
+
+        return jax.jit(tangent)
+
+    def sample() -> dict[str, Any]:
+        walls = np.asarray(sim.state.walls)
+        return {"step": int(sim.state.step),
+                "void_ratio": measure.void_ratio(walls[3:] - walls[:3], n),
+                "Z": measure.mean_coordination(len(sim.pair_contacts()["i"]), n)}
+
+    samples = [sample()]
+    steps, increments = [], []
+    forward_s = derivative_s = 0.0
+    while True:
+        if sim.converged():
+            reason = "energy"
+            break
+        if (scene.stop_rule == "stationary" and scene.stop_ratio > 0 and stationary(
+                samples, scene.stationary_window, scene.stationary_tol)):
+            reason = "stationary"
+            break
+        if int(sim.state.step) >= scene.max_steps:
+            reason = "max_steps"
+            break
+        if sim.skin not in compiled:
+            compiled[sim.skin] = make(sim.skin)
+        t0 = time.perf_counter()
+        d, overflow = compiled[sim.skin](sim.state, sim.neighbors, sim.params)
+        d = float(d)
+        derivative_s += time.perf_counter() - t0
+        if float(overflow):
+            sim.reallocate()  # the window's own rebuild overflowed: a wider list, again
+            continue
+        t0 = time.perf_counter()
+        start = int(sim.state.step)
+        sim.advance_steps(window)
+        forward_s += time.perf_counter() - t0
+        if int(sim.state.step) != start + window:
+            raise RuntimeError("the run stopped inside a window (its state blew up)")
+        steps.append(int(sim.state.step))
+        increments.append(d)
+        if steps[-1] % scene.series_every < window:
+            samples.append(sample())
+            if progress is not None:
+                progress(dict(samples[-1], slope=float(np.sum(increments))))
+    cumulative = np.cumsum(increments).tolist() if increments else []
+    walls = np.asarray(sim.state.walls)
+    return WindowedSlope(wrt, window, steps, increments, cumulative,
+                         float(cumulative[-1]) if cumulative else 0.0,
+                         measure.void_ratio(walls[3:] - walls[:3], n), reason, forward_s,
+                         derivative_s)

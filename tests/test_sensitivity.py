@@ -82,8 +82,9 @@ def test_derivatives_match_central_differences_of_real_runs(packed, both_modes):
         for sign in (1, -1):
             changed = scene.replace(**{key: getattr(scene, key) * math.exp(sign * h)})
             cfg = dict(config)
-            if name == "sigma_e":  # physical velocities fixed: reduced ones scale
+            if name == "sigma_e":  # physical velocities and spins fixed: reduced ones scale
                 cfg["velocities"] = config["velocities"] * math.exp(-sign * h / 2)
+                cfg["spins"] = config["spins"] * math.exp(-sign * h / 2)
             _, sim = contacts_after(changed, cfg, STEPS)
             walls = np.asarray(sim.state.walls)
             values.append(np.prod(walls[3:] - walls[:3]) / (scene.n_particles * math.pi / 6) - 1)
@@ -187,3 +188,28 @@ def test_ensemble_slope_is_the_mean_of_paired_differences():
         assert slope == pytest.approx((e[0] - e[1]) / 0.4, rel=1e-9, abs=1e-12)
     assert out.mean == pytest.approx(np.mean(out.slopes))
     assert out.slopes[0] < 0 and out.slopes[1] < 0  # more pressure, denser
+
+
+def test_the_first_window_of_the_windowed_estimator_is_the_pathwise_derivative(
+        packed, both_modes):
+    from jaxcompact.sensitivity import sensitivity, windowed_slope
+
+    scene, config, _ = packed
+    half = STEPS // 2
+    one = windowed_slope(scene, "sigma_e", window=STEPS, configuration=config)
+    assert one.steps == [STEPS] and one.stop_reason == "max_steps"
+    # Both differentiate the production run itself (its springs advanced once at the start).
+    assert both_modes["forward"].values["void_ratio"] == pytest.approx(one.void_ratio, rel=1e-12)
+    assert one.slope == pytest.approx(both_modes["forward"].derivatives["void_ratio"]["sigma_e"],
+                                      rel=1e-10)
+    # Two windows: the first is the pathwise derivative over its own length (which the
+    # central differences above check), the second starts afresh from the run's state, so
+    # the sum is not the derivative over both (the tangent carried across is dropped).
+    two = windowed_slope(scene, "sigma_e", window=half, configuration=config)
+    short = sensitivity(scene, ["sigma_e"], half, "forward", configuration=config)
+    assert two.steps == [half, STEPS]
+    assert two.increments[0] == pytest.approx(short.derivatives["void_ratio"]["sigma_e"],
+                                              rel=1e-10)
+    assert two.cumulative[-1] == pytest.approx(sum(two.increments), rel=1e-14)
+    assert two.void_ratio == pytest.approx(one.void_ratio, rel=1e-12)  # the same run
+    assert abs(two.increments[1]) > 1e-9
