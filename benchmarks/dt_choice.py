@@ -152,9 +152,9 @@ def table(args) -> int:
             totals[n][2] += len(here)
             print(f"| {label} | {SETTINGS[n][0]} | {len(here)} | " + " | ".join(cells) +
                   f" | {steps / len(here):.0f} | {wall / len(here):.0f} | {capped} |")
-    print("\n| setting | runs | steps per run | wall s per run | wall time against dt 0.1 "
-          "step law (per run) | measures within the scatter |")
-    print("|---|---|---|---|---|---|")
+    print("\n| setting | runs | steps per run | wall s per run | ms per step | wall time "
+          "against dt 0.1 step law (per run) | measures within the scatter |")
+    print("|---|---|---|---|---|---|---|")
     base = totals.get("dt01")
     for n in names:
         steps, wall, count = totals[n]
@@ -163,7 +163,7 @@ def table(args) -> int:
         ratio = (wall / count) / (base[1] / base[2]) if base and base[2] else math.nan
         inside = f"{passes[n][0]}/{passes[n][1]}" if passes[n][1] else "-"
         print(f"| {SETTINGS[n][0]} | {count} | {steps / count:.0f} | {wall / count:.1f} | "
-              f"{ratio:.2f} | {inside} |")
+              f"{1e3 * wall / steps:.3f} | {ratio:.2f} | {inside} |")
     print("\nWall times come from the stores (one pinned worker per core, both cores busy); "
           "runs at a point differ by seed, so compare totals over the same seeds.")
     return 0

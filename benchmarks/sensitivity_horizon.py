@@ -3,6 +3,10 @@ ratio with respect to ln sigma_e against central finite differences of real runs
 function of the horizon.
 
     python benchmarks/sensitivity_horizon.py [--n 200] [--steps 10000] [--every 100]
+        [--h 1e-2 1e-3 1e-4 1e-5] [--set KEY=VALUE ...]
+
+--set changes a scene key of every scene (a TOML literal), e.g. the contact timing:
+--set contact_timing='"resolved"' --set damping_velocity='"implicit"'.
 
 For each scene, one jvp gives d e(k) / d ln sigma_e after every step k; central differences
 come from the time series of pairs of ordinary runs (max_steps = steps, stop_ratio = 0) at
@@ -40,7 +44,15 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=10000)
     parser.add_argument("--every", type=int, default=100)
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--h", type=float, nargs="+", default=list(STEPS_H))
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     args = parser.parse_args()
+    import tomllib
+
+    overrides = {}
+    for item in args.set:
+        key, _, value = item.partition("=")
+        overrides[key.strip()] = tomllib.loads(f"v = {value}")["v"]
     import jax
     import jax.numpy as jnp
 
@@ -52,7 +64,8 @@ def main() -> None:
         scene = Scene.from_dict({
             "n_particles": args.n, "sigma_c_mpa": sigma_c, "pressure_mpa": p,
             "sigma_e_mpa": sigma_e, "seed": args.seed, "stop_ratio": 0.0,
-            "max_steps": args.steps, "series_every": args.every, "dtype": "float64"})
+            "max_steps": args.steps, "series_every": args.every, "dtype": "float64",
+            **overrides})
         model = Differentiable(scene, args.steps)
         dtype = model.compaction.dtype
 
@@ -65,19 +78,20 @@ def main() -> None:
         tangent = np.asarray(tangent)
         steps, e0, z0 = series(scene)
         fd = {}
-        for h in STEPS_H:
+        for h in args.h:
             _, plus, _ = series(scene.replace(sigma_e_mpa=sigma_e * math.exp(h)))
             _, minus, _ = series(scene.replace(sigma_e_mpa=sigma_e * math.exp(-h)))
             fd[h] = (plus - minus) / (2 * h)
         print(f"\nsigma_c = {sigma_c:g}, p = {p:g}, sigma_e = {sigma_e:g} MPa, N = {args.n}, "
-              f"seed {args.seed}: d e / d ln sigma_e")
-        print("| steps | Z | e | AD (jvp) | " + " | ".join(f"FD h={h:g}" for h in STEPS_H)
+              f"seed {args.seed}{', ' + ', '.join(args.set) if args.set else ''}: "
+              "d e / d ln sigma_e")
+        print("| steps | Z | e | AD (jvp) | " + " | ".join(f"FD h={h:g}" for h in args.h)
               + " | max rel. diff |")
-        print("|---:|---:|---:|---:|" + "---:|" * len(STEPS_H) + "---:|")
+        print("|---:|---:|---:|---:|" + "---:|" * len(args.h) + "---:|")
         for k in horizons:
             i = int(np.searchsorted(steps, k))
             ad = tangent[k - 1]
-            values = [fd[h][i] for h in STEPS_H]
+            values = [fd[h][i] for h in args.h]
             worst = max(abs(v - ad) for v in values) / max(abs(ad), 1e-300)
             print(f"| {k} | {z0[i]:.2f} | {e0[i]:.5f} | {ad:.6e} | "
                   + " | ".join(f"{v:.6e}" for v in values) + f" | {worst:.1e} |", flush=True)
