@@ -11,6 +11,7 @@ the mean, times two).  The speed is the total steps and wall time to the stop.
     python benchmarks/dt_choice.py run --cpu 0 --settings dt005 &    # or a queue per core
     python benchmarks/dt_choice.py run --cpu 1 --settings dt01 dt01_resolved dt02_resolved &
     python benchmarks/dt_choice.py table
+    python benchmarks/dt_choice.py cost [--cpu 0]   # ms per step, side by side (quiet machine)
 
 `run` is resumable (each store is a campaign file) and uses the default sweep (one pinned
 worker per core).  Seeds go in order, every setting's seed 1 before any seed 2.
@@ -169,6 +170,53 @@ def table(args) -> int:
     return 0
 
 
+def cost(args) -> int:
+    """ms per step of each setting on the same compaction (the plateau point at p = 0.01,
+    seed 1, after its first 2000 steps), alternating settings over the repeats: the per-step
+    price of each scheme, apart from how many steps it takes."""
+    import os
+    import time
+
+    if args.cpu is not None:
+        os.sched_setaffinity(0, {args.cpu})
+        os.environ["XLA_FLAGS"] = ("--xla_cpu_multi_thread_eigen=false "
+                                   "intra_op_parallelism_threads=1")
+    import tomllib
+
+    from jaxcompact.scene import Scene
+    from jaxcompact.simulation import Compaction
+
+    base = tomllib.loads(SWEEP.read_text())["scene"]
+    base.update(sigma_c_mpa=118.0, pressure_mpa=0.01, sigma_e_mpa=1e4)
+    sims = {}
+    for name in args.settings:
+        keys = dict(base)
+        for item in SETTINGS[name][1]:
+            key, _, value = item.partition("=")
+            keys[key] = tomllib.loads(f"v = {value}")["v"]
+        sim = Compaction(Scene.from_dict(keys))
+        sim.advance_steps(2000)
+        sims[name] = sim
+    times = {name: [] for name in sims}
+    for _ in range(args.repeats):
+        for name, sim in sims.items():
+            start, started = int(sim.state.step), time.perf_counter()
+            sim.advance_steps(args.steps)
+            done = int(sim.state.step) - start
+            if done < args.steps:
+                raise SystemExit(f"{name}: the stop test fired inside the timing")
+            times[name].append((time.perf_counter() - started) / done)
+    first = None
+    print(f"| setting | ms per step (best of {args.repeats} x {args.steps} steps) | against "
+          f"{SETTINGS[args.settings[0]][0]} |")
+    print("|---|---|---|")
+    for name, values in times.items():
+        best = min(values)
+        first = first or best
+        print(f"| {SETTINGS[name][0]} | {1e3 * best:.3f} | {best / first:.3f} |")
+    return 0
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -179,8 +227,14 @@ def main() -> int:
                        help="run this queue as one worker on this core (start one queue "
                             "per core, with different settings)")
     sub.add_parser("table", help="the speed-against-error table")
+    p_cost = sub.add_parser("cost", help="ms per step of each setting, side by side")
+    p_cost.add_argument("--settings", nargs="+", default=["dt01", "dt01_resolved"],
+                        choices=list(SETTINGS))
+    p_cost.add_argument("--steps", type=int, default=2000)
+    p_cost.add_argument("--repeats", type=int, default=5)
+    p_cost.add_argument("--cpu", type=int, default=None)
     args = parser.parse_args()
-    return run(args) if args.command == "run" else table(args)
+    return {"run": run, "table": table, "cost": cost}[args.command](args)
 
 
 if __name__ == "__main__":
