@@ -118,12 +118,15 @@ def table(args) -> int:
     if Path(args.ensemble).exists():
         ensemble = [r["attrs"] for r in read_runs(args.ensemble).values()
                     if r["attrs"]["status"] == "done"]
+    from jaxcompact.sweep import read_toml
+
+    initial = float(read_toml(CAMPAIGN_SWEEP, "sweep file")[1]["scene"]["initial_void_ratio"])
     print(f"campaign {args.campaign} ({len(campaign)} runs), ensemble {args.ensemble} "
           f"({len(ensemble)} runs); d e / d ln sigma_e at sigma_e = 10^4 MPa\n")
     print("| point | campaign, between its converged sigma_e (MPa) | joint fit | "
           "ensemble (seeds) | "
-          "pathwise, first window | windowed sum (W, seed: sum; windows; share of the "
-          "last half) |")
+          "pathwise, first window | windowed sum (W, seed: sum at fixed steps (at fixed "
+          "physical time); windows; share of the last half) |")
     print("|---|---|---|---|---|---|")
     for name, (sc, p, se) in POINTS.items():
         at = {float(r["sigma_e_mpa"]): r for r in campaign
@@ -161,8 +164,10 @@ def table(args) -> int:
             half = inc[len(inc) // 2:].sum() / rec["slope"] if rec["slope"] else math.nan
             tag = f" {' '.join(rec['set'])}" if rec["set"] else ""
             first.append(f"W={rec['window']}{tag}: {inc[0]:+.4g}")
-            summed.append(f"W={rec['window']}, s{rec['seed']}{tag}: {rec['slope']:+.4g}; "
-                          f"{len(inc)}; {half:.2f}")
+            start = rec.get("void_ratio_start", initial)
+            fixed = rec["slope"] + 0.5 * (rec["void_ratio"] - start)
+            summed.append(f"W={rec['window']}, s{rec['seed']}{tag}: {rec['slope']:+.4g} "
+                          f"(fixed time {fixed:+.4g}); {len(inc)}; {half:.2f}")
         cells.append("; ".join(first) or "-")
         cells.append("; ".join(summed) or "-")
         print(f"| {name} ({sc:g}, {p:g}) | " + " | ".join(cells) + " |")

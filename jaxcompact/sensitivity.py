@@ -368,6 +368,8 @@ class WindowedSlope:
     increments: list[float]    # per window: d e(window's end) / d ln(param), state held
     cumulative: list[float]    # their running sum
     slope: float               # the sum over the whole compaction
+    slope_fixed_time: float    # the same with every window at a fixed physical duration
+    void_ratio_start: float
     void_ratio: float
     stop_reason: str
     forward_s: float
@@ -391,7 +393,9 @@ def windowed_slope(scene: Scene, wrt: str = "sigma_e", window: int = 200,
 
     What it leaves out is the dependence of each window's starting state on the parameter
     (that is what makes the full pathwise derivative chaotic); docs/sensitivity.md measures
-    whether what is left is the campaign's slope.
+    whether what is left is the campaign's slope.  Windows are a fixed number of steps;
+    ``slope_fixed_time`` is the sum with windows of a fixed physical duration instead (for
+    sigma_e, whose change rescales the time step).
     """
     from .system import stationary
 
@@ -467,7 +471,11 @@ def windowed_slope(scene: Scene, wrt: str = "sigma_e", window: int = 200,
                 progress(dict(samples[-1], slope=float(np.sum(increments))))
     cumulative = np.cumsum(increments).tolist() if increments else []
     walls = np.asarray(sim.state.walls)
-    return WindowedSlope(wrt, window, steps, increments, cumulative,
-                         float(cumulative[-1]) if cumulative else 0.0,
-                         measure.void_ratio(walls[3:] - walls[:3], n), reason, forward_s,
-                         derivative_s)
+    end = measure.void_ratio(walls[3:] - walls[:3], n)
+    slope = float(cumulative[-1]) if cumulative else 0.0
+    # A window of W steps lasts W dt, and dt goes as sigma_e^(-1/2): at a fixed physical
+    # duration it holds W (1 + h/2) steps, which adds (rate) W / 2 = (its change of e) / 2
+    # per window, (e_end - e_start) / 2 over the run (the mean rate over each window).
+    fixed_time = slope + (0.5 * (end - samples[0]["void_ratio"]) if wrt == "sigma_e" else 0.0)
+    return WindowedSlope(wrt, window, steps, increments, cumulative, slope, fixed_time,
+                         samples[0]["void_ratio"], end, reason, forward_s, derivative_s)
