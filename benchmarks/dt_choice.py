@@ -50,7 +50,10 @@ SETTINGS: dict[str, tuple[str, list[str]]] = {
     "dt015_resolved": ("dt 0.15, resolved + implicit", RESOLVED + _at_dt(0.15)),
     "dt02": ("dt 0.2, step law", _at_dt(0.2)),
 }
-DEFAULT_RUN = ["dt005", "dt01", "dt01_resolved", "dt02_resolved"]
+DEFAULT_RUN = ["dt005", "dt01", "dt01_resolved", "dt015_resolved"]
+# The stores in data/ hold dt005 and dt01 with seeds 1-3, dt01_resolved and dt015_resolved
+# with seeds 1-2, dt02_resolved seed 1 at 4 points (stopped once it had blown up) and dt02
+# seed 1 at the pair and the plateau (--only sigma_c_mpa=118.0 --only sigma_c_mpa=3.031).
 
 POINTS = [  # (label, sigma_c, p, sigma_e)
     ("cohesionless soft, p = 1", 0.002, 1.0, 500.0),
