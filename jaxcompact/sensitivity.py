@@ -44,7 +44,7 @@ from .integrate import (
     step,
 )
 from .scene import InputError, Scene
-from .simulation import Compaction
+from .simulation import Compaction, stationary
 
 #: Parameters one can differentiate by, with the exponents of (sigma_c, p, sigma_e) in the
 #: reduced f_c and pressure and of sigma_e in the initial reduced velocities.
@@ -397,8 +397,6 @@ def windowed_slope(scene: Scene, wrt: str = "sigma_e", window: int = 200,
     ``slope_fixed_time`` is the sum with windows of a fixed physical duration instead (for
     sigma_e, whose change rescales the time step).
     """
-    from .system import stationary
-
     if wrt not in PARAMETERS:
         raise InputError("--wrt", f"must be one of {', '.join(PARAMETERS)}, got {wrt!r}")
     if window < 1:
