@@ -184,20 +184,14 @@ def cost(args) -> int:
         os.sched_setaffinity(0, {args.cpu})
         os.environ["XLA_FLAGS"] = ("--xla_cpu_multi_thread_eigen=false "
                                    "intra_op_parallelism_threads=1")
-    import tomllib
-
-    from jaxcompact.scene import Scene
+    from jaxcompact.scene import Scene, parse_overrides, read_toml
     from jaxcompact.simulation import Compaction
 
-    base = tomllib.loads(SWEEP.read_text())["scene"]
+    base = read_toml(SWEEP, "sweep file")[1]["scene"]
     base.update(sigma_c_mpa=118.0, pressure_mpa=0.01, sigma_e_mpa=1e4)
     sims = {}
     for name in args.settings:
-        keys = dict(base)
-        for item in SETTINGS[name][1]:
-            key, _, value = item.partition("=")
-            keys[key] = tomllib.loads(f"v = {value}")["v"]
-        sim = Compaction(Scene.from_dict(keys))
+        sim = Compaction(Scene.from_dict(dict(base, **parse_overrides(SETTINGS[name][1]))))
         sim.advance_steps(2000)
         sims[name] = sim
     times = {name: [] for name in sims}

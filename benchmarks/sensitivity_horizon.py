@@ -47,12 +47,9 @@ def main() -> None:
     parser.add_argument("--h", type=float, nargs="+", default=list(STEPS_H))
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     args = parser.parse_args()
-    import tomllib
+    from jaxcompact.scene import parse_overrides
 
-    overrides = {}
-    for item in args.set:
-        key, _, value = item.partition("=")
-        overrides[key.strip()] = tomllib.loads(f"v = {value}")["v"]
+    overrides = parse_overrides(args.set)
     import jax
     import jax.numpy as jnp
 

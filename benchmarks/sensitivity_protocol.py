@@ -41,16 +41,6 @@ POINTS = {  # name -> (sigma_c, p, sigma_e) MPa
 }
 
 
-def _overrides(items: list[str]) -> dict:
-    import tomllib
-
-    out = {}
-    for item in items:
-        key, _, value = item.partition("=")
-        out[key.strip()] = tomllib.loads(f"v = {value}")["v"]
-    return out
-
-
 def _scene(name: str, overrides: dict, seed: int):
     from jaxcompact.scene import Scene
     from jaxcompact.sweep import read_toml
@@ -71,10 +61,11 @@ def windows(args) -> int:
     if args.cpu is not None:
         os.sched_setaffinity(0, {args.cpu})
         os.environ["XLA_FLAGS"] = SINGLE_THREAD  # before jax is imported
+    from jaxcompact.scene import parse_overrides
     from jaxcompact.sensitivity import windowed_slope
 
+    overrides = parse_overrides(args.set)
     OUT.mkdir(parents=True, exist_ok=True)
-    overrides = _overrides(args.set)
     for name in args.points:
         for window in args.windows:
             path = _label(name, window, args.seed, args.set)

@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import time
-import tomllib
 
 import numpy as np
 
@@ -157,9 +156,9 @@ def main() -> None:
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="scene key of every run (TOML literal); may repeat")
     args = parser.parse_args()
-    for item in args.set:
-        key, _, value = item.partition("=")
-        EXTRA[key.strip()] = tomllib.loads(f"v = {value}")["v"]
+    from jaxcompact.scene import parse_overrides
+
+    EXTRA.update(parse_overrides(args.set))
     import jax
 
     print(f"devices: {jax.devices()}")

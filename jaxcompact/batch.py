@@ -365,17 +365,10 @@ class Batch:
     def _check(self, i: int, converged: np.ndarray) -> bool:
         """The single run's pre-chunk stop rules; True when member i has finished."""
         member = self.members[i]
-        scene = member.scene
-        last = member.samples[-1]
-        if converged[i]:
-            self._finish(i, "energy")
-        elif scene.stop_rule == "stationary" and scene.stop_ratio > 0 and system.stationary(
-                member.samples, scene.stationary_window, scene.stationary_tol):
-            self._finish(i, "stationary")
-        elif last["step"] >= scene.max_steps:
-            self._finish(i, "max_steps")
-        else:
+        reason = system.stop_reason(member.scene, member.samples, bool(converged[i]))
+        if reason is None:
             return False
+        self._finish(i, reason)
         return True
 
     def _start_afresh(self) -> None:

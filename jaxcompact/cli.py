@@ -14,7 +14,16 @@ import textwrap
 import time
 from pathlib import Path
 
-from .scene import KEYS, InputError, SceneError, key_help, load_scene, parse_value, read_toml
+from .scene import (
+    KEYS,
+    InputError,
+    SceneError,
+    key_help,
+    load_scene,
+    parse_overrides,
+    parse_pairs,
+    read_toml,
+)
 
 #: As near the process start as this module can see (the interpreter and the light
 #: imports above come before it): the origin of ``run --profile``.
@@ -42,20 +51,6 @@ def _para(text: str) -> str:
 
 
 SCENE_HELP = _scene_help()
-
-
-def _pairs(pairs: list[str], option: str) -> list[tuple[str, object]]:
-    out = []
-    for pair in pairs:
-        if "=" not in pair:
-            raise InputError(option, f"takes key=value, got {pair!r}")
-        key, value = pair.split("=", 1)
-        out.append((key.strip(), parse_value(value.strip())))
-    return out
-
-
-def _overrides(pairs: list[str]) -> dict:
-    return dict(_pairs(pairs, "--set"))
 
 
 def _out_file(name: str, example: str = "run.h5") -> Path:
@@ -129,7 +124,7 @@ def _check_toml(name: str, what: str = "sweep file") -> None:
 def cmd_run(args) -> int:
     from .store import run_id
 
-    scene = load_scene(args.scene, _overrides(args.set))
+    scene = load_scene(args.scene, parse_overrides(args.set))
     out = _out_file(args.out)
     for warning in scene.warnings():
         print(f"warning: {warning}", file=sys.stderr)
@@ -172,7 +167,8 @@ def cmd_sweep(args) -> int:
     _out_file(args.out, "campaign.h5")
     from .sweep import choose_executor, describe, load_sweep, select
 
-    campaign = select(load_sweep(args.sweep, _overrides(args.set)), _pairs(args.only, "--only"))
+    campaign = select(load_sweep(args.sweep, parse_overrides(args.set)),
+                      parse_pairs(args.only, "--only"))
     out = _out_file(args.out, "campaign.h5")
     if args.time_limit is not None and args.time_limit <= 0:
         raise InputError("--time-limit", f"must be > 0 hours, got {args.time_limit}")
@@ -228,7 +224,7 @@ def _ids(campaign):
 def cmd_sensitivity(args) -> int:
     import json
 
-    scene = load_scene(args.scene, _overrides(args.set))
+    scene = load_scene(args.scene, parse_overrides(args.set))
     steps = args.steps
     if steps < 1:
         raise InputError("--steps", f"must be >= 1, got {steps}")

@@ -414,6 +414,23 @@ def parse_value(text: str) -> Any:
         return text
 
 
+def parse_pairs(pairs: list[str], option: str) -> list[tuple[str, Any]]:
+    """``key=value`` arguments of ``option`` (``--set``, ``--only``), values parsed as by
+    :func:`parse_value`; one without ``=`` is an InputError naming the option."""
+    out = []
+    for pair in pairs:
+        if "=" not in pair:
+            raise InputError(option, f"takes key=value, got {pair!r}")
+        key, value = pair.split("=", 1)
+        out.append((key.strip(), parse_value(value.strip())))
+    return out
+
+
+def parse_overrides(pairs: list[str]) -> dict[str, Any]:
+    """Scene keys from ``--set key=value`` arguments."""
+    return dict(parse_pairs(pairs, "--set"))
+
+
 def read_toml(path: str | Path, what: str) -> tuple[str, dict[str, Any]]:
     """The text and the tables of a TOML file; a missing, non-file or broken one is an
     InputError naming ``what`` (e.g. "scene file") and the path."""

@@ -44,7 +44,8 @@ from .integrate import (
     step,
 )
 from .scene import InputError, Scene
-from .simulation import Compaction, stationary
+from .simulation import Compaction
+from .system import stop_reason
 
 #: Parameters one can differentiate by, with the exponents of (sigma_c, p, sigma_e) in the
 #: reduced f_c and pressure and of sigma_e in the initial reduced velocities.
@@ -436,15 +437,9 @@ def windowed_slope(scene: Scene, wrt: str = "sigma_e", window: int = 200,
     steps, increments = [], []
     forward_s = derivative_s = 0.0
     while True:
-        if sim.converged():
-            reason = "energy"
-            break
-        if (scene.stop_rule == "stationary" and scene.stop_ratio > 0 and stationary(
-                samples, scene.stationary_window, scene.stationary_tol)):
-            reason = "stationary"
-            break
-        if int(sim.state.step) >= scene.max_steps:
-            reason = "max_steps"
+        # The batch's own stop rules, so that the run ends where a campaign's would.
+        reason = stop_reason(scene, samples, sim.converged())
+        if reason is not None:
             break
         if sim.skin not in compiled:
             compiled[sim.skin] = make(sim.skin)
@@ -463,7 +458,7 @@ def windowed_slope(scene: Scene, wrt: str = "sigma_e", window: int = 200,
             raise RuntimeError("the run stopped inside a window (its state blew up)")
         steps.append(int(sim.state.step))
         increments.append(d)
-        if steps[-1] % scene.series_every < window:
+        if steps[-1] % scene.series_every < window or steps[-1] >= scene.max_steps:
             samples.append(sample())
             if progress is not None:
                 progress(dict(samples[-1], slope=float(np.sum(increments))))

@@ -580,6 +580,19 @@ class System:
         return pressure_forces(self.state.walls, self.params.pressure)
 
 
+def stop_reason(scene: Scene, samples: list[dict[str, Any]], converged: bool) -> str | None:
+    """The single run's stop rules, checked between chunks in this order: "energy" (the
+    compiled test met), "stationary" (with that rule), "max_steps"; None: go on."""
+    if converged:
+        return "energy"
+    if scene.stop_rule == "stationary" and scene.stop_ratio > 0 and stationary(
+            samples, scene.stationary_window, scene.stationary_tol):
+        return "stationary"
+    if samples[-1]["step"] >= scene.max_steps:
+        return "max_steps"
+    return None
+
+
 def stationary(samples: list[dict[str, Any]], window: int, tol: float) -> bool:
     """True when, over the trailing ``window`` steps, the void ratio and Z each varied by
     at most ``tol`` relative to their mean (needs samples spanning the whole window)."""
