@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import collections
 import functools
+import math
 from typing import NamedTuple
 
 import jax
@@ -19,7 +20,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from .contact import Physics
-from .forces import total_forces
+from .forces import pair_geometry, total_forces
 from .neighbors import remap_history
 from .state import Params, State
 from .walls import near_wall_slots, pressure_forces
@@ -113,13 +114,18 @@ def blown_up(state: State):
     return ~(jnp.isfinite(state.kinetic) & jnp.isfinite(state.elastic))
 
 
+def drift_exceeds(state: State, params: Params, reference, limit):
+    """Would the next drift put any particle more than ``limit`` from ``reference``?"""
+    drift = params.dt * (state.velocities + 0.5 * params.dt * state.forces)
+    moved = state.positions + drift - reference
+    return jnp.max(jnp.sum(moved**2, axis=-1)) > limit**2
+
+
 def next_drift_exceeds(state: State, params: Params, physics: Physics, half_skin):
     """Would the next drift put any particle, or any wall, more than skin/2 from where it
     was at the last list build?  (Then a pair or a particle-wall contact could be missed.)"""
     half = 0.5 * params.dt
-    drift = params.dt * (state.velocities + half * state.forces)
-    moved = state.positions + drift - state.reference_positions
-    exceeds = jnp.max(jnp.sum(moved**2, axis=-1)) > half_skin**2
+    exceeds = drift_exceeds(state, params, state.reference_positions, half_skin)
     if physics.moving_walls:
         wall_drift = params.dt * (state.wall_velocities
                                   + (half / params.wall_mass) * state.wall_forces)
@@ -156,25 +162,93 @@ class ChunkInfo(NamedTuple):
     overflow: jnp.ndarray  # the list built at the end overflowed (state still valid)
     rebuilds: jnp.ndarray
     too_fast: jnp.ndarray  # one step would move a particle more than skin/2 from a fresh list
+    refreshes: jnp.ndarray  # contact sub-lists built (0 when the chunk steps on the full list)
+    fallbacks: jnp.ndarray  # sub-list periods stepped on the full list instead (see below)
 
 
 #: How many times each compiled chunk was traced (one per shape; the sweep logs it).
 TRACES: collections.Counter = collections.Counter()
 
+#: Margin (in d) of the contact sub-list: the pairs of the neighbour list within this gap
+#: of contact, refreshed from the list whenever a particle has moved half of it.
+CONTACT_MARGIN = 0.05
+
+
+def contact_width(list_width: int) -> int:
+    """Slots of the contact sub-list for a neighbour list ``list_width`` wide (static).
+
+    The rows of a packing hold at most 9 partners within 0.05 d of contact at N = 500 to
+    17 657 (benchmarks/contact_sublist.py); a row with more steps that period on the full
+    list, so the width costs speed when too small, never correctness."""
+    return max(10, math.ceil(0.6 * list_width))
+
+
+def contact_sublist(positions, idx, margin, width: int):
+    """The slots of the Dense list ``idx`` (N, M) whose gap is below ``margin``, packed to
+    the front of each row in list order, ``width`` of them per row.
+
+    Returns ``(sel, inv, sub, over)``: ``sel`` (width, N) the list slot of each sub-list
+    slot (M = none), ``inv`` (M, N) the sub-list slot of each list slot (width = none),
+    ``sub`` (N, width) the partners (N = none, like the list's padding), and ``over``,
+    True when some row has more than ``width`` such partners (then the sub-list is
+    incomplete and must not be used)."""
+    n, m = idx.shape
+    gap, _, _, valid = pair_geometry(positions, idx)
+    keep = valid & (gap < margin)  # (M, N)
+    place = jnp.cumsum(keep, axis=0, dtype=jnp.int32) - 1
+    over = jnp.any(place[-1] >= width)
+    target = jnp.where(keep & (place < width), place, width)
+    rows = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[None, :], (m, n))
+    slot = jnp.broadcast_to(jnp.arange(m, dtype=jnp.int32)[:, None], (m, n))
+    sel = jnp.full((width, n), m, jnp.int32).at[target, rows].set(slot, mode="drop")
+    inv = jnp.full((m, n), width, jnp.int32).at[slot, rows].set(target, mode="drop")
+    sub = jnp.where(sel < m, jnp.take_along_axis(idx.T, jnp.minimum(sel, m - 1), axis=0), n)
+    return sel, inv, sub.T.astype(idx.dtype), over
+
+
+def springs_to_sublist(history, sel):
+    """Springs (3, M, N) of the list's slots -> (3, width, N) of the sub-list's."""
+    if history is None:
+        return None
+    m = history.shape[1]
+    picked = jnp.take_along_axis(history, jnp.minimum(sel, m - 1)[None], axis=1)
+    return jnp.where((sel < m)[None], picked, 0.0).astype(history.dtype)
+
+
+def springs_to_list(history, inv):
+    """Springs (3, width, N) of the sub-list -> (3, M, N) of the list (zero elsewhere:
+    every pair outside the sub-list was out of contact, so its spring was zero)."""
+    if history is None:
+        return None
+    padded = jnp.concatenate([history, jnp.zeros_like(history[:, :1])], axis=1)
+    return jnp.take_along_axis(padded, inv[None], axis=1)
+
 
 @functools.cache
-def make_advance(physics: Physics, skin: float):
+def make_advance(physics: Physics, skin: float, margin: float = CONTACT_MARGIN):
     """Compiled ``advance(state, neighbors, params, n_steps) -> (state, neighbors, info)``.
 
     Runs up to ``n_steps`` steps (a traced number, so chunk length never recompiles).
     A list that overflows when rebuilt is never used: the chunk ends with the state and the
     last valid list, and ``info.overflow`` tells the host to reallocate.
+
+    With ``margin`` > 0 (and a list wider than :func:`contact_width`), the steps use a
+    contact sub-list: the list's pairs within ``margin`` of contact, rebuilt from the list
+    (a gap pass, no cell search) whenever a particle has moved ``margin``/2 since, so that
+    no pair outside it can touch before then.  The law then runs on about half the slots
+    of a reference-size list (whose width is set by its most crowded row and its skin).
+    The springs move to the sub-list's slots and back exactly; the forces are the same sums
+    in the same order, so the trajectory equals the full list's to rounding.  A period in
+    which some row has more than the sub-list's width within the margin, or a particle
+    would drift margin/2 in one step, runs on the full list instead.
     """
     half_skin = 0.5 * skin
 
     def advance(state: State, neighbors, params: Params, n_steps):
         TRACES[(physics, skin, 1)] += 1  # runs only when traced: counts compilations
         limit = state.step + n_steps
+        width = contact_width(neighbors.idx.shape[1])
+        use_sublist = margin > 0 and width < neighbors.idx.shape[1]
 
         def running(s):
             return (s.step < limit) & ~converged(s, params) & ~blown_up(s)
@@ -182,27 +256,58 @@ def make_advance(physics: Physics, skin: float):
         def inner_cond(s):
             return running(s) & ~next_drift_exceeds(s, params, physics, half_skin)
 
+        def on_full_list(s, nbrs):
+            return lax.while_loop(inner_cond, lambda t: step(t, nbrs.idx, params, physics), s)
+
+        def on_sublists(s, nbrs):
+            """Steps until the list itself needs a rebuild, each sub-list period on a fresh
+            sub-list."""
+
+            def period(carry):
+                s, refreshes, fallbacks = carry
+                sel, inv, sub, over = contact_sublist(s.positions, nbrs.idx, margin, width)
+                reference = s.positions
+                over = over | drift_exceeds(s, params, reference, 0.5 * margin)
+
+                def sub_cond(t):
+                    return inner_cond(t) & ~drift_exceeds(t, params, reference, 0.5 * margin)
+
+                def with_sublist(s):
+                    t = s._replace(history=springs_to_sublist(s.history, sel))
+                    t = lax.while_loop(sub_cond, lambda t: step(t, sub, params, physics), t)
+                    return t._replace(history=springs_to_list(t.history, inv))
+
+                s = lax.cond(over, lambda s: on_full_list(s, nbrs), with_sublist, s)
+                return s, refreshes + 1, fallbacks + over.astype(jnp.int32)
+
+            zero = jnp.asarray(0, jnp.int32)
+            return lax.while_loop(lambda c: inner_cond(c[0]), period, (s, zero, zero))
+
         def outer_cond(carry):
-            s, _, overflow, _, idle = carry
+            s, _, overflow, _, idle, _, _ = carry
             return running(s) & ~overflow & (idle < 2)
 
         def outer_body(carry):
-            s, nbrs, _, rebuilds, idle = carry
+            s, nbrs, _, rebuilds, idle, refreshes, fallbacks = carry
             before = s.step
-            s = lax.while_loop(inner_cond, lambda t: step(t, nbrs.idx, params, physics), s)
+            if use_sublist:
+                s, fresh, fell = on_sublists(s, nbrs)
+                refreshes, fallbacks = refreshes + fresh, fallbacks + fell
+            else:
+                s = on_full_list(s, nbrs)
             # No step right after a rebuild means a single drift exceeds skin/2.
             idle = jnp.where(s.step == before, idle + 1, 0)
             s, nbrs, overflow = rebuild(s, nbrs, skin)
-            return s, nbrs, overflow, rebuilds + 1, idle
+            return s, nbrs, overflow, rebuilds + 1, idle, refreshes, fallbacks
 
-        init = (state, neighbors, jnp.asarray(False), jnp.asarray(0, jnp.int32),
-                jnp.asarray(0, jnp.int32))
-        state, neighbors, overflow, rebuilds, idle = lax.while_loop(outer_cond, outer_body, init)
-        return state, neighbors, ChunkInfo(overflow, rebuilds, idle >= 2)
+        zero = jnp.asarray(0, jnp.int32)
+        init = (state, neighbors, jnp.asarray(False), zero, zero, zero, zero)
+        state, neighbors, overflow, rebuilds, idle, refreshes, fallbacks = lax.while_loop(
+            outer_cond, outer_body, init)
+        return state, neighbors, ChunkInfo(overflow, rebuilds, idle >= 2, refreshes,
+                                           fallbacks)
 
     return jax.jit(advance)
-
-
 
 
 class BatchInfo(NamedTuple):

@@ -8,7 +8,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxcompact.integrate import compute_forces, step
+from jaxcompact.integrate import (
+    compute_forces,
+    contact_sublist,
+    contact_width,
+    make_advance,
+    springs_to_list,
+    springs_to_sublist,
+    step,
+)
 from jaxcompact.neighbors import remap_history
 
 from .conftest import make_compaction, reduced_fc
@@ -105,6 +113,64 @@ def test_remap_moves_springs_with_their_partners():
     assert np.array_equal(out[1, 1], hist[1, 0])
     assert np.all(out[2] == 0) and np.all(out[3] == 0)
     assert np.all(out[0, 3] == 0)  # padding never inherits a spring
+
+
+def test_contact_sublist_holds_the_pairs_within_its_margin_in_list_order():
+    rng = np.random.default_rng(5)
+    n, m, margin = 60, 9, 0.3
+    positions = rng.uniform(0.0, 4.0, (n, 3))
+    idx = np.full((n, m), n)
+    for i in range(n):
+        near = [j for j in np.argsort(np.linalg.norm(positions - positions[i], axis=1))
+                if j != i][:rng.integers(0, m + 1)]
+        idx[i, :len(near)] = rng.permutation(near)
+    gaps = np.linalg.norm(positions[np.minimum(idx, n - 1)] - positions[:, None], axis=2) - 1
+    within = (idx < n) & (gaps < margin)
+    widest = int(within.sum(1).max())
+    history = jnp.asarray(rng.normal(size=(3, m, n)) * within.T[None])
+    for width, overflows in ((widest, False), (widest - 1, True)):
+        sel, inv, sub, over = contact_sublist(jnp.asarray(positions), jnp.asarray(idx),
+                                              margin, width)
+        assert bool(over) == overflows
+        if overflows:
+            continue
+        sub = np.asarray(sub)
+        for i in range(n):
+            expected = idx[i][within[i]]
+            assert np.array_equal(sub[i, :len(expected)], expected)
+            assert np.all(sub[i, len(expected):] == n)
+        springs = springs_to_sublist(history, sel)
+        assert np.array_equal(np.asarray(springs_to_list(springs, inv)), np.asarray(history))
+        for i in range(n):
+            for t in range(width):
+                if sub[i, t] < n:
+                    s = list(idx[i]).index(sub[i, t])
+                    assert np.array_equal(springs[:, t, i], history[:, s, i])
+
+
+def test_contact_sublist_steps_equal_the_full_lists_and_fall_back_when_it_cannot_serve():
+    """The same chunk on the full list, on contact sub-lists, and with a margin so thin
+    that every sub-list period falls back to the full list."""
+    base = squeezed_gas(skin=0.3, capacity_multiplier=3.0)
+    width = base.neighbors.idx.shape[1]
+    assert contact_width(width) < width  # the sub-list is in use
+    steps = jnp.asarray(3000)
+    ends = {}
+    for margin in (0.0, 0.05, 1e-9):
+        advance = make_advance(base.physics, base.skin, margin)
+        state, nbrs, info = advance(base.state, base.neighbors, base.params, steps)
+        assert not bool(info.overflow) and int(state.step) == 3000
+        ends[margin] = (state, info)
+    full, sub, thin = (ends[m] for m in (0.0, 0.05, 1e-9))
+    assert int(full[1].refreshes) == 0
+    assert int(sub[1].refreshes) > 20 and int(sub[1].fallbacks) == 0
+    assert int(thin[1].fallbacks) == int(thin[1].refreshes) > 0
+    assert int(np.sum(np.asarray(full[0].history[0]) != 0)) > 20  # springs are under test
+    for state, _ in (sub, thin):
+        assert np.allclose(state.positions, full[0].positions, rtol=0, atol=1e-11)
+        assert np.allclose(state.spins, full[0].spins, rtol=0, atol=1e-10)
+        assert np.allclose(state.history, full[0].history, rtol=0, atol=1e-11)
+        assert np.allclose(state.walls, full[0].walls, rtol=0, atol=1e-11)
 
 
 @pytest.mark.parametrize("walls", ["fixed"])
