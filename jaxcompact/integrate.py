@@ -4,8 +4,9 @@ The step follows LAMMPS/LIGGGHTS ``nve/sphere``: half kick, drift, forces evalua
 the half-step velocities (damping and the tangential increment), half kick.  A chunk is
 one compiled ``while_loop`` of steps that also rebuilds the neighbour list whenever the
 next drift could take a particle more than skin/2 from where the list was built, and
-stops early on the energy test, on a non-finite state, or on a list overflow.  The host
-sees only chunk ends.
+stops early on the energy test, on a non-finite state, or on a list overflow.  Between
+rebuilds a single run steps on a contact sub-list of the list (:func:`make_advance`).  The
+host sees only chunk ends.
 """
 
 from __future__ import annotations
@@ -177,9 +178,9 @@ CONTACT_MARGIN = 0.05
 def contact_width(list_width: int) -> int:
     """Slots of the contact sub-list for a neighbour list ``list_width`` wide (static).
 
-    The rows of a packing hold at most 9 partners within 0.05 d of contact at N = 500 to
-    17 657 (benchmarks/contact_sublist.py); a row with more steps that period on the full
-    list, so the width costs speed when too small, never correctness."""
+    The widest row within 0.05 d of contact held 7-9 partners at the stages measured at
+    N = 500 and 17 657 (benchmarks/contact_sublist.py); a sub-list period with a wider row
+    steps on the full list, so a width too small costs speed, never correctness."""
     return max(10, math.ceil(0.6 * list_width))
 
 
