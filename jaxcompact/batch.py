@@ -74,6 +74,8 @@ class Member:
         self.started = started
         self.rebuilds = compaction.rebuilds  # a prepared compaction may have stepped already
         self.reallocations = compaction.reallocations
+        self.refreshes = compaction.sublist_refreshes
+        self.fallbacks = compaction.sublist_fallbacks
         self.target = 0
         self.needs_wide = False  # it outran the batch's skin, which was widened for it
 
@@ -355,6 +357,8 @@ class Batch:
         compaction.skin = self.skin
         compaction.rebuilds = member.rebuilds
         compaction.reallocations = member.reallocations
+        compaction.sublist_refreshes = member.refreshes
+        compaction.sublist_fallbacks = member.fallbacks
         wall_time = time.perf_counter() - member.started
         result = compaction.result(member.samples, reason, failure, wall_time)
         self.members[i] = None
@@ -459,9 +463,12 @@ class Batch:
             self.states, self.neighbors, info = self.advance(
                 self.states, self.neighbors, self.params, jnp.asarray(n_steps))
             rebuilds = np.asarray(info.rebuilds)
+            refreshes, fallbacks = np.asarray(info.refreshes), np.asarray(info.fallbacks)
             for i in active:
                 if self.members[i] is not None:
                     self.members[i].rebuilds += int(rebuilds[i])
+                    self.members[i].refreshes += int(refreshes[i])
+                    self.members[i].fallbacks += int(fallbacks[i])
             too_fast = np.asarray(info.too_fast)
             if np.any(too_fast):
                 self._widen_skin(too_fast)

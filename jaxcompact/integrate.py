@@ -315,6 +315,8 @@ class BatchInfo(NamedTuple):
     overflow: jnp.ndarray  # scalar: a member's rebuilt list overflowed (all states valid)
     rebuilds: jnp.ndarray  # (B,) list builds of each member in the chunk
     too_fast: jnp.ndarray  # (B,) a fresh list could not take a single step
+    refreshes: jnp.ndarray  # (B,) contact sub-lists built (0: the vmapped program has none)
+    fallbacks: jnp.ndarray  # (B,) sub-list periods stepped on the full list instead
 
 
 def _where(mask, new, old):
@@ -419,7 +421,9 @@ def make_batched_advance(physics: Physics, skin: float, batch: int):
 
         states, neighbors, late, closed = lax.cond(
             ~overflow & ~jnp.any(too_fast), closing, skip, (states, neighbors))
-        return states, neighbors, BatchInfo(overflow | late, rebuilds + closed, too_fast)
+        none = jnp.zeros_like(rebuilds)
+        return states, neighbors, BatchInfo(overflow | late, rebuilds + closed, too_fast,
+                                            none, none)
 
     return jax.jit(advance)
 
@@ -439,7 +443,9 @@ def _width_one(physics: Physics, skin: float):
     def advance(states: State, neighbors, params: Params, n_steps):
         state, nbrs, info = single(row(states), row(neighbors), row(params), n_steps[0])
         return stack(state), stack(nbrs), BatchInfo(info.overflow, info.rebuilds[None],
-                                                    info.too_fast[None])
+                                                    info.too_fast[None],
+                                                    info.refreshes[None],
+                                                    info.fallbacks[None])
 
     return jax.jit(advance)
 

@@ -366,6 +366,8 @@ class System:
         self.state = self._kinetic(state, self.params)
         self.reallocations = 0
         self.rebuilds = 0
+        self.sublist_refreshes = 0
+        self.sublist_fallbacks = 0
 
     def _allocate(self, positions, at_least: int = 0):
         nbrs = self.neighbor_fns.allocate(positions)
@@ -435,6 +437,8 @@ class System:
                                              self.jnp.asarray(remaining, self.jnp.int64))
             self.state, self.neighbors = state, nbrs
             self.rebuilds += int(info.rebuilds)
+            self.sublist_refreshes += int(info.refreshes)
+            self.sublist_fallbacks += int(info.fallbacks)
             if bool(info.too_fast):
                 self._widen_skin()
                 continue
@@ -513,6 +517,9 @@ class System:
             "neighbor_rebuilds": self.rebuilds,
             "neighbor_reallocations": self.reallocations,
             "neighbor_capacity": int(self.neighbors.idx.shape[1]),
+            # a run whose crowded rows keep overflowing the sub-list is slower; say so
+            "contact_sublist_refreshes": self.sublist_refreshes,
+            "contact_sublist_fallbacks": self.sublist_fallbacks,
             "final_skin": self.skin,
         }
         scalars.update(measure.bulk_measures(

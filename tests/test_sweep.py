@@ -75,6 +75,12 @@ def test_batched_runs_equal_single_runs(runs):
     for seed, result in results.items():
         assert_same_run(result, single[seed])
     assert [results[s].scalars["steps"] for s in (0, 1, 2)] == [1000, 500, 1000]
+    # A run alone steps on contact sub-lists between rebuilds; the vmapped batch does not,
+    # and each record says which it did.
+    for seed, result in results.items():
+        assert single[seed].scalars["contact_sublist_refreshes"] > 0
+        assert result.scalars["contact_sublist_refreshes"] == 0
+        assert result.scalars["contact_sublist_fallbacks"] == 0
 
 
 def test_refill_order_and_width_do_not_change_results(runs):
@@ -113,6 +119,8 @@ def test_a_run_in_a_batch_of_one_is_the_run_alone_whatever_ran_before(runs):
         assert np.array_equal(result.final["positions"], alone.final["positions"])
         assert result.scalars["void_ratio"] == alone.scalars["void_ratio"]
         assert result.scalars["steps"] == alone.scalars["steps"]
+        for key in ("contact_sublist_refreshes", "contact_sublist_fallbacks"):
+            assert result.scalars[key] == alone.scalars[key]
 
 
 def test_list_overflow_in_a_batch_is_recovered(runs):
