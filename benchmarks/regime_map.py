@@ -41,6 +41,9 @@ REGIMES: dict[str, tuple[str, str, list[str]]] = {
     "mass_1e3": ("m_w/m", "1e3", ["wall_mass_rule=\"ratio\"", "wall_mass_ratio=1e3"]),
     "agitation_3p0": ("p_k", "3 p_0", [f"kinetic_pressure_mpa={3 * P0}"]),
     "mass_1e5": ("m_w/m", "1e5", ["wall_mass_rule=\"ratio\"", "wall_mass_ratio=1e5"]),
+    # finding 6 inside the heavy-wall regime: m_w/m = 1e5 4x either way
+    "mass_2.5e4": ("m_w/m", "2.5e4", ["wall_mass_rule=\"ratio\"", "wall_mass_ratio=2.5e4"]),
+    "mass_4e5": ("m_w/m", "4e5", ["wall_mass_rule=\"ratio\"", "wall_mass_ratio=4e5"]),
     # finding 6 inside a regime: the wall mass 4x either way (areal rule, 96 -> 384, 24)
     "agitation_3p0_mass_x4": ("p_k, m_w", "3 p_0, areal x 4",
                               [f"kinetic_pressure_mpa={3 * P0}", "wall_mass_ratio=384.0"]),
@@ -50,6 +53,12 @@ REGIMES: dict[str, tuple[str, str, list[str]]] = {
                              [f"kinetic_pressure_mpa={P0}", "wall_mass_ratio=384.0"]),
     "agitation_p0_mass_div4": ("p_k, m_w", "p_0, areal / 4",
                                [f"kinetic_pressure_mpa={P0}", "wall_mass_ratio=24.0"]),
+    # between the two agitation levels that bracket the reference's e_0 at sigma_c = 118
+    "agitation_2p0": ("p_k", "2 p_0", [f"kinetic_pressure_mpa={2 * P0}"]),
+    "agitation_2p0_mass_x4": ("p_k, m_w", "2 p_0, areal x 4",
+                              [f"kinetic_pressure_mpa={2 * P0}", "wall_mass_ratio=384.0"]),
+    "agitation_2p0_mass_div4": ("p_k, m_w", "2 p_0, areal / 4",
+                                [f"kinetic_pressure_mpa={2 * P0}", "wall_mass_ratio=24.0"]),
     # the same regime at N = 2000 (the check of the chosen defaults at two sizes)
     "agitation_p0_n2000": ("p_k, N", "p_0, N = 2000",
                            [f"kinetic_pressure_mpa={P0}", "n_particles=2000"]),
