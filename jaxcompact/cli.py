@@ -360,7 +360,7 @@ def cmd_show(args) -> int:
 def _read_campaigns(args) -> dict:
     """The options checked and the runs read, before JAX loads: a bad option or a missing
     or broken file is refused in a fraction of a second."""
-    from .store import read_runs
+    from .store import first_copies, read_runs
 
     if args.bootstrap < 20:
         raise InputError("--bootstrap", f"must be >= 20, got {args.bootstrap}")
@@ -370,13 +370,7 @@ def _read_campaigns(args) -> dict:
         raise InputError("--level", f"must be in (0, 1), got {args.level}")
     if args.gamma is not None and not math.isfinite(args.gamma):
         raise InputError("--gamma", f"must be a finite number, got {args.gamma}")
-    runs: dict = {}
-    shared = 0
-    for path in args.file:
-        # A run id names one scene, so a run held by two files is the same run: kept once.
-        for rid, run in read_runs(path).items():
-            shared += rid in runs
-            runs.setdefault(rid, run)
+    runs, shared = first_copies(read_runs(path) for path in args.file)
     if shared:
         print(f"notice: {shared} run(s) are held by more than one file; the first file's copy "
               "is used", file=sys.stderr)

@@ -133,6 +133,19 @@ def read_runs(path: str | Path) -> dict[str, dict[str, Any]]:
     return out
 
 
+def first_copies(files) -> tuple[dict[str, dict[str, Any]], int]:
+    """The runs of several files read with :func:`read_runs`, each run id once: a run id
+    names one scene, so a run held by two files is the same run, and the first file's copy
+    is kept.  Also returns how many copies were left out."""
+    runs: dict[str, dict[str, Any]] = {}
+    shared = 0
+    for held in files:
+        for rid, run in held.items():
+            shared += rid in runs
+            runs.setdefault(rid, run)
+    return runs, shared
+
+
 def _plain(value):
     if isinstance(value, np.generic):
         return value.item()
