@@ -118,7 +118,7 @@ def run(args) -> int:
                    "--only", f"seed={seed}", "--batch", "1"]
         for item in SLICES[part]:
             command += ["--only", item]
-        for item in REGIMES[name][2]:
+        for item in REGIMES[name][2] + args.set:
             command += ["--set", item]
         if cpu is not None:
             command = ["taskset", "-c", str(cpu)] + command
@@ -343,6 +343,10 @@ def main(argv=None) -> int:
                        help=f"run these pieces (regimes: {', '.join(REGIMES)}; slices: "
                             f"{', '.join(SLICES)})")
     p_run.add_argument("--cpu", type=int, help="pin to this core")
+    p_run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                       help="a scene key for every piece, after the regime's own (e.g. "
+                            "max_steps=1200000 for slow walls; it changes the run ids, so a "
+                            "piece resumes only with the same --set)")
     sub.add_parser("merge", help="fold each regime's seed files into data/regime_<name>.h5")
     p_table = sub.add_parser("table", help="print the map")
     p_table.add_argument("--measure", choices=("box", "bulk", "window"), default="box",
