@@ -22,11 +22,12 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 
 import numpy as np
 
 from jaxcompact.scaling import campaign_table
-from jaxcompact.scene import RIGID_LIMIT
+from jaxcompact.scene import RIGID_LIMIT, InputError
 from jaxcompact.store import first_copies, read_runs
 
 LARGE_ETA = 100.0
@@ -48,7 +49,8 @@ def stiffness(t) -> None:
     rows = np.flatnonzero((t["family"] == "main") & _at(t, 3.031, 0.1))
     rows = rows[np.argsort(t["sigma_e"][rows])]
     print("finding 1: sigma_c = 3.031, p = 0.1; e against sigma_e")
-    print("  " + ", ".join(f"{t['sigma_e'][i]:g}: {_e(t, i)}" for i in rows))
+    print("  " + (", ".join(f"{t['sigma_e'][i]:g}: {_e(t, i)}" for i in rows)
+                  or "no main-grid runs there"))
 
 
 def _describe(t, i) -> str:
@@ -118,9 +120,16 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("files", nargs="+")
     args = parser.parse_args(argv)
-    held = [read_runs(path) for path in args.files]
+    try:
+        held = [read_runs(path) for path in args.files]
+    except InputError as err:
+        print(f"findings: error: {err}", file=sys.stderr)
+        return 2
     runs, _ = first_copies(held)
     done = {rid: r for rid, r in runs.items() if r["attrs"].get("status") == "done"}
+    if not done:
+        print(f"findings: error: {', '.join(args.files)} hold(s) no done runs", file=sys.stderr)
+        return 2
     t = campaign_table(done)
     print(f"{len(done)} done runs")
     stiffness(t)
