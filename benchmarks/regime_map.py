@@ -62,6 +62,12 @@ REGIMES: dict[str, tuple[str, str, list[str]]] = {
     # the same regime at N = 2000 (the check of the chosen defaults at two sizes)
     "agitation_p0_n2000": ("p_k, N", "p_0, N = 2000",
                            [f"kinetic_pressure_mpa={P0}", "n_particles=2000"]),
+    # the heavy-wall regime at N = 2000 with the same wall mass per face area as
+    # m_w/m = 1e5 at N = 500 (so the same wall travel time per diameter under p S / m_w)
+    "mass_1e5_n2000": ("m_w/m, N", "1e5 per N = 500 face area, N = 2000",
+                       ["wall_mass_rule=\"areal\"",
+                        f"wall_mass_ratio={1e5 * (17657 / 500) ** (2 / 3):.6g}",
+                        "n_particles=2000"]),
 }
 
 SINGLE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
@@ -77,7 +83,11 @@ def merged(name: str) -> Path:
 
 #: slices of the sweep file, so that the decisive points of every regime run first
 SLICES = {
-    "low": ["pressure_mpa=0.01"],  # the loosest points: sigma_c = 118 and 400 at p = 0.01
+    # the loosest points: sigma_c = 118 and 400 at p = 0.01
+    "low": ["pressure_mpa=0.01", "sigma_e_mpa=10000.0"],
+    # the same two points at the grid's outer sigma_e (the plateau's sigma_e dependence)
+    "sigma_e": ["pressure_mpa=0.01", "sigma_e_mpa=2236.0", "sigma_e_mpa=200000.0"],
+    "soft": ["sigma_e_mpa=500.0"],  # the stiffness pair's soft end
     "fall": ["sigma_c_mpa=118.0", "pressure_mpa=0.1", "pressure_mpa=1.0"],  # e_max(p)
     "rest": ["sigma_c_mpa=0.02297", "sigma_c_mpa=3.031"],  # dense point, stiffness pair
     "p1": ["sigma_c_mpa=118.0", "pressure_mpa=1.0"],  # the plateau at the highest p
@@ -149,6 +159,10 @@ POINTS = [  # (label, sigma_c, p, sigma_e)
     ("dense", 0.02297, 0.1, 1e4),
     ("soft (3.03, 500)", 3.031, 0.1, 500.0),
     ("stiff (3.03, 2e5)", 3.031, 0.1, 2e5),
+    ("118 @ 0.01, 2236", 118.0, 0.01, 2236.0),
+    ("118 @ 0.01, 2e5", 118.0, 0.01, 2e5),
+    ("400 @ 0.01, 2236", 400.0, 0.01, 2236.0),
+    ("400 @ 0.01, 2e5", 400.0, 0.01, 2e5),
 ]
 
 
