@@ -68,6 +68,13 @@ REGIMES: dict[str, tuple[str, str, list[str]]] = {
                        ["wall_mass_rule=\"areal\"",
                         f"wall_mass_ratio={1e5 * (17657 / 500) ** (2 / 3):.6g}",
                         "n_particles=2000"]),
+    # finding 6's other half inside the heavy-wall regime: the initial void ratio
+    "mass_1e5_ei2": ("m_w/m, e_i", "1e5, e_i = 2.0",
+                     ["wall_mass_rule=\"ratio\"", "wall_mass_ratio=1e5",
+                      "initial_void_ratio=2.0"]),
+    "mass_1e5_ei2.5": ("m_w/m, e_i", "1e5, e_i = 2.5",
+                       ["wall_mass_rule=\"ratio\"", "wall_mass_ratio=1e5",
+                        "initial_void_ratio=2.5"]),
 }
 
 SINGLE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
