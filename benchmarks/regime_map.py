@@ -75,6 +75,16 @@ REGIMES: dict[str, tuple[str, str, list[str]]] = {
     "mass_1e5_ei2.5": ("m_w/m, e_i", "1e5, e_i = 2.5",
                        ["wall_mass_rule=\"ratio\"", "wall_mass_ratio=1e5",
                         "initial_void_ratio=2.5"]),
+    # and inside the agitation regimes (the loosest points; the main grid's e_i family at
+    # p_0 has sigma_c = 400 only)
+    "agitation_p0_ei2": ("p_k, e_i", "p_0, e_i = 2.0",
+                         [f"kinetic_pressure_mpa={P0}", "initial_void_ratio=2.0"]),
+    "agitation_p0_ei2.5": ("p_k, e_i", "p_0, e_i = 2.5",
+                           [f"kinetic_pressure_mpa={P0}", "initial_void_ratio=2.5"]),
+    "agitation_2p0_ei2": ("p_k, e_i", "2 p_0, e_i = 2.0",
+                          [f"kinetic_pressure_mpa={2 * P0}", "initial_void_ratio=2.0"]),
+    "agitation_2p0_ei2.5": ("p_k, e_i", "2 p_0, e_i = 2.5",
+                            [f"kinetic_pressure_mpa={2 * P0}", "initial_void_ratio=2.5"]),
 }
 
 SINGLE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
