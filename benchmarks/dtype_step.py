@@ -19,23 +19,17 @@ Run it on a quiet machine, one pinned single-threaded process:
 from __future__ import annotations
 
 import argparse
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from contact_sublist import timed
 from large_n_breakdown import soft_point
 
 from jaxcompact.integrate import make_advance
 from jaxcompact.measure import void_ratio
 from jaxcompact.simulation import Compaction
 from jaxcompact.walls import box_lengths
-
-
-def timed(fn, *args) -> float:
-    started = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    return time.perf_counter() - started
 
 
 def main() -> None:
