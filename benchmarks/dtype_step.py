@@ -5,7 +5,7 @@
 
 For each dtype, one run of the stiffness pair's soft point of ``sweeps/finite_size.toml``
 (the same packing: the packing does not depend on the dtype) advances to each stage; there
-the same chunk of steps (the default ``make_advance``, contact sub-list included) is timed
+the same chunk of steps (the run's own compiled ``advance``, contact sub-list included) is timed
 for every dtype, interleaved, as medians over ``--repeats``.  It prints each dtype's list
 width, ms/step, its cost against the first dtype, and e at the stage (so that a dtype whose
 run has drifted from the others shows it).
@@ -26,7 +26,6 @@ import numpy as np
 from contact_sublist import timed
 from large_n_breakdown import soft_point
 
-from jaxcompact.integrate import make_advance
 from jaxcompact.measure import void_ratio
 from jaxcompact.simulation import Compaction
 from jaxcompact.walls import box_lengths
@@ -49,9 +48,9 @@ def main() -> None:
         chunks = {}
         for dtype, c in runs.items():
             c.advance_steps(stage - int(c.state.step))
-            advance = make_advance(c.physics, c.skin)
+            advance = c.advance  # the run's own compiled steps (the default, sub-list included)
             chunk = (c.state, c.neighbors, c.params, jnp.asarray(args.steps))
-            end = advance(*chunk)  # compiles, and gives the steps the chunk really ran
+            end = advance(*chunk)  # warms up, and gives the steps the chunk really ran
             jax.block_until_ready(end)
             chunks[dtype] = (advance, chunk, int(end[0].step) - int(c.state.step))
         times = {dtype: [] for dtype in runs}

@@ -28,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxcompact.scene import REFERENCE_N
+
 ROOT = Path(__file__).resolve().parent.parent
 SWEEP = ROOT / "sweeps" / "regime_map.toml"
 P0 = 0.01  # MPa, the lowest applied pressure
@@ -66,7 +68,7 @@ REGIMES: dict[str, tuple[str, str, list[str]]] = {
     # m_w/m = 1e5 at N = 500 (so the same wall travel time per diameter under p S / m_w)
     "mass_1e5_n2000": ("m_w/m, N", "1e5 per N = 500 face area, N = 2000",
                        ["wall_mass_rule=\"areal\"",
-                        f"wall_mass_ratio={1e5 * (17657 / 500) ** (2 / 3):.6g}",
+                        f"wall_mass_ratio={1e5 * (REFERENCE_N / 500) ** (2 / 3):.6g}",
                         "n_particles=2000"]),
     # finding 6's other half inside the heavy-wall regime: the initial void ratio
     "mass_1e5_ei2": ("m_w/m, e_i", "1e5, e_i = 2.0",
@@ -242,7 +244,7 @@ def predicted_ratio(attrs) -> float:
     faces = [1.6 * side**2] * 4 + [side**2] * 2
     m_w = attrs["wall_mass_ratio"]
     if attrs["wall_mass_rule"] == "areal":
-        m_w *= (n / 17657) ** (2.0 / 3.0)
+        m_w *= (n / REFERENCE_N) ** (2.0 / 3.0)
     p = attrs["pressure_mpa"] / attrs["sigma_e_mpa"]
     t_wall = float(np.mean([math.sqrt(2.0 * m_w / (p * s)) for s in faces]))
     v_k = math.sqrt(attrs["kinetic_pressure_mpa"] / attrs["sigma_e_mpa"]
