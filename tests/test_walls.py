@@ -85,3 +85,14 @@ def test_stop_test_without_rotation_is_met_no_later(converged_run):
     result = Compaction(scene).run()
     assert result.scalars["stop_reason"] == "energy"
     assert result.scalars["steps"] <= converged_run.scalars["steps"]
+
+
+def test_energy_test_stops_the_run_at_the_first_step_it_holds(converged_run):
+    # A loose stop ratio, so that the test is met early; then the same run capped one step
+    # before (the same steps up to there): the test did not hold then.
+    scene = converged_run.scene.replace(stop_ratio=1e-2)
+    stop = Compaction(scene).run().scalars
+    assert stop["stop_reason"] == "energy" and stop["steps"] < scene.max_steps
+    before = scene.replace(max_steps=stop["steps"] - 1)
+    capped = Compaction(before).run().scalars
+    assert capped["stop_reason"] == "max_steps" and capped["steps"] == before.max_steps
