@@ -23,6 +23,13 @@ REFERENCE_KINETIC_PRESSURE_MPA = 0.01 / 57.0
 DEFAULT_KINETIC_PRESSURE_MPA = 0.01
 #: sigma_c / sigma_e above which the equilibrium overlap f_c/k_n exceeds 5 % of d.
 RIGID_LIMIT = 0.05
+#: Largest alpha_n x dt_factor measured stable in a packing with the damping evaluated at
+#: the predicted (or implicit) velocity.  The explicit damping has a step bound of its own,
+#: set by the sum of a particle's contact dampers, not by one contact: at N = 500 the
+#: damping family ran normally at 0.5 x 0.1 = 0.05 and at 0.75 x 0.05 = 0.0375, but at
+#: 0.75 x 0.1 = 0.075 its runs kept KE/E_el near 1 to the cap and at high adhesion blew
+#: their boxes out (docs/reproduction.md, finding 7).
+DAMPING_STEP_LIMIT = 0.05
 #: Particle count of the reference study, whose walls weigh 96 m (SPEC section 1).
 REFERENCE_N = 17657
 
@@ -347,6 +354,14 @@ class Scene:
                 f"overlap f_c/k_n is {100 * self.overlap_ratio:.3g}% of d, outside the "
                 "rigid-particle model's range of validity"
             )
+        if (self.damping_velocity != "half_step"
+                and self.alpha_n * self.dt_factor > DAMPING_STEP_LIMIT):
+            out.append(
+                f"alpha_n x dt_factor = {self.alpha_n * self.dt_factor:.3g} > "
+                f"{DAMPING_STEP_LIMIT}: the {self.damping_velocity} damping may be unstable "
+                "in a packing (measured at 0.075: KE/E_el near 1 to the cap, boxes blown "
+                f"out); lower dt_factor to {DAMPING_STEP_LIMIT / self.alpha_n:.3g} or below"
+            )
         if self.dtype == "float32" and self.pressure_mpa / self.sigma_e_mpa < 1e-3:
             out.append(
                 "float32 with p/sigma_e < 1e-3: contact overlaps approach the float32 "
@@ -400,8 +415,9 @@ class Scene:
 def contact_time() -> float:
     """Undamped binary contact time pi sqrt(m_eff/k_n) of two particles, reduced units.
 
-    The undamped value (m_eff = m/2) bounds the stiffest oscillation the integrator sees;
-    damping only lengthens the contact, so the time step stays stable for any alpha_n.
+    The undamped value (m_eff = m/2) bounds the stiffest oscillation of one contact.  It
+    does not bound the damping's own step limit in a packing, where a particle's dampers add
+    up: see DAMPING_STEP_LIMIT.
     """
     return math.pi / math.sqrt(2.0)
 

@@ -89,6 +89,18 @@ def test_soft_scene_is_warned_about():
     assert not Scene.from_dict({}).warnings()
 
 
+def test_damping_past_its_measured_step_limit_is_warned_about():
+    # The damping family's settings: 0.5 x 0.1 and 0.75 x 0.05 ran normally, 0.75 x 0.1 not.
+    def warned(**keys):
+        return any("damping may be unstable" in w for w in Scene.from_dict(keys).warnings())
+
+    assert warned(alpha_n=0.75, dt_factor=0.1)
+    assert warned(alpha_n=0.75, dt_factor=0.1, damping_velocity="implicit")
+    assert not warned(alpha_n=0.5, dt_factor=0.1)
+    assert not warned(alpha_n=0.75, dt_factor=0.05)
+    assert not warned(alpha_n=0.75, dt_factor=0.1, damping_velocity="half_step")
+
+
 def test_scene_file_and_overrides(tmp_path):
     path = tmp_path / "s.toml"
     path.write_text("[scene]\nn_particles = 40\npressure_mpa = 0.5\n")
