@@ -175,13 +175,28 @@ TRACES: collections.Counter = collections.Counter()
 CONTACT_MARGIN = 0.05
 
 
+#: Sub-list width for lists up to DENSE_LIST_WIDTH slots: at most 12 unit spheres fit
+#: around one with their centres within 1.045 d (13 need 1.0453 d: Tammes), so with overlaps
+#: small a row within the 0.05 d margin rarely holds more.  Lists that wide come from the
+#: default skin (12-24 slots in the finite-size series' runs); wider ones, from skins
+#: widened for deformable particles, keep 0.6 of their width (not measured).
+DENSE_SUBLIST_WIDTH = 12
+DENSE_LIST_WIDTH = 32
+
+
 def contact_width(list_width: int) -> int:
     """Slots of the contact sub-list for a neighbour list ``list_width`` wide (static).
 
     The widest row within 0.05 d of contact held 7-9 partners at the stages measured at
-    N = 500 and 17 657 (benchmarks/contact_sublist.py); a sub-list period with a wider row
-    steps on the full list, so a width too small costs speed, never correctness."""
-    return max(10, math.ceil(0.6 * list_width))
+    N = 500 and 17 657 (benchmarks/contact_sublist.py, sublist_width.py); a sub-list
+    period with a wider row steps on the full list, so a width too small costs speed,
+    never correctness.  Capping the width at 12 for the 24-slot list of a whole N = 17 657
+    run cost 0.82 of the run's wall time (0 fallbacks, the same e and Z to the bit;
+    docs/performance.md)."""
+    width = max(10, math.ceil(0.6 * list_width))
+    if list_width <= DENSE_LIST_WIDTH:
+        width = min(width, DENSE_SUBLIST_WIDTH)
+    return width
 
 
 def contact_sublist(positions, idx, margin, width: int):
