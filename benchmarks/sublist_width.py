@@ -27,23 +27,16 @@ import numpy as np
 from contact_sublist import timed
 from large_n_breakdown import soft_point
 
-from jaxcompact import integrate
 from jaxcompact.forces import pair_geometry
+from jaxcompact.integrate import CONTACT_MARGIN, contact_width, make_advance
 from jaxcompact.simulation import Compaction
 
 
 def variants(c: Compaction, widths: list[int]) -> dict:
     """The default advance and one per fixed width (each its own compilation)."""
-    default = integrate.contact_width
-    fns = {"default": integrate.make_advance(c.physics, c.skin)}
-    try:
-        for w in widths:
-            integrate.contact_width = lambda m, w=w: w
-            integrate.make_advance.cache_clear()
-            fns[f"width {w}"] = integrate.make_advance(c.physics, c.skin)
-    finally:
-        integrate.contact_width = default
-        integrate.make_advance.cache_clear()
+    fns = {"default": make_advance(c.physics, c.skin)}
+    for w in widths:
+        fns[f"width {w}"] = make_advance(c.physics, c.skin, width=w)
     return fns
 
 
@@ -65,7 +58,7 @@ def main() -> None:
         c.advance_steps(stage - int(c.state.step))
         m = c.neighbors.idx.shape[1]
         gap = np.asarray(pair_geometry(c.state.positions, c.neighbors.idx)[0])
-        widest = int((gap < integrate.CONTACT_MARGIN).sum(0).max())
+        widest = int((gap < CONTACT_MARGIN).sum(0).max())
         fns = variants(c, args.widths)
         chunk = (c.state, c.neighbors, c.params, jnp.asarray(args.steps))
         ends = {k: f(*chunk) for k, f in fns.items()}  # warms up every variant
@@ -79,7 +72,7 @@ def main() -> None:
         for k in fns:
             info = ends[k][2]
             dx = float(jnp.max(jnp.abs(ends[k][0].positions - ends["default"][0].positions)))
-            name = f"default ({integrate.contact_width(m)})" if k == "default" else k
+            name = f"default ({contact_width(m)})" if k == "default" else k
             t = float(np.median(times[k]))
             print(f"| {int(c.state.step)} | {m} | {widest} | {name} | {int(info.refreshes)} "
                   f"({int(info.fallbacks)}) | {dx:.1e} | {1e3 * t / done:.2f} | "

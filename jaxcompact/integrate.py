@@ -241,7 +241,8 @@ def springs_to_list(history, inv):
 
 
 @functools.cache
-def make_advance(physics: Physics, skin: float, margin: float = CONTACT_MARGIN):
+def make_advance(physics: Physics, skin: float, margin: float = CONTACT_MARGIN,
+                 width: int | None = None):
     """Compiled ``advance(state, neighbors, params, n_steps) -> (state, neighbors, info)``.
 
     Runs up to ``n_steps`` steps (a traced number, so chunk length never recompiles).
@@ -256,14 +257,17 @@ def make_advance(physics: Physics, skin: float, margin: float = CONTACT_MARGIN):
     The springs move to the sub-list's slots and back exactly; the forces are the same sums
     in the same order, so the trajectory equals the full list's to rounding.  A period in
     which some row has more than the sub-list's width within the margin, or a particle
-    would drift margin/2 in one step, runs on the full list instead.
+    would drift margin/2 in one step, runs on the full list instead.  ``width``: the
+    sub-list's slots, None for :func:`contact_width` of the list's width (benchmarks
+    compare others).
     """
     half_skin = 0.5 * skin
+    fixed_width = width
 
     def advance(state: State, neighbors, params: Params, n_steps):
         TRACES[(physics, skin, 1)] += 1  # runs only when traced: counts compilations
         limit = state.step + n_steps
-        width = contact_width(neighbors.idx.shape[1])
+        width = fixed_width or contact_width(neighbors.idx.shape[1])
         use_sublist = margin > 0 and width < neighbors.idx.shape[1]
 
         def running(s):
