@@ -64,6 +64,9 @@ REGIMES: dict[str, tuple[str, str, list[str]]] = {
     # the same regime at N = 2000 (the check of the chosen defaults at two sizes)
     "agitation_p0_n2000": ("p_k, N", "p_0, N = 2000",
                            [f"kinetic_pressure_mpa={P0}", "n_particles=2000"]),
+    # the agitation level that puts sigma_c = 118 on e_0 at N = 500, at N = 2000
+    "agitation_2p0_n2000": ("p_k, N", "2 p_0, N = 2000",
+                            [f"kinetic_pressure_mpa={2 * P0}", "n_particles=2000"]),
     # the heavy-wall regime at N = 2000 with the same wall mass per face area as
     # m_w/m = 1e5 at N = 500 (so the same wall travel time per diameter under p S / m_w)
     "mass_1e5_n2000": ("m_w/m, N", "1e5 per N = 500 face area, N = 2000",
