@@ -8,9 +8,9 @@ advances to each stage; there each piece is compiled on its own and timed as a m
 ``--repeats`` calls: a step on the contact sub-list (ten in one compiled loop), the same
 on the full list, a sub-list refresh (the gap pass and packing, and the springs moved to
 the sub-list and back), and a list rebuild, split into jax-md's ``update`` and the springs'
-remap.  ``--run`` reads a stored whole run of the same scene (its steps, rebuilds,
-refreshes and wall time) and prints the share of its time each kind of upkeep took at
-these costs.
+remap.  ``--run`` reads stored whole runs of the same scene (their steps, rebuilds,
+refreshes and wall times) and prints the share of each run's time each kind of upkeep
+took at these costs.
 
 Run it on a quiet machine, one pinned single-threaded process:
 
@@ -94,18 +94,19 @@ def main() -> None:
                   f"{costs[piece]:.2f} | {costs[piece] / costs['step']:.2f} |", flush=True)
     if args.run:
         with h5py.File(args.run, "r") as fh:
-            (attrs,) = [dict(g.attrs) for g in fh["runs"].values()]
-        wall = float(attrs["wall_time_s"])
-        rebuild_s = attrs["neighbor_rebuilds"] * (costs["jax-md update"]
-                                                  + costs["spring remap"]) / 1e3
-        refresh_s = attrs["contact_sublist_refreshes"] * costs["refresh"] / 1e3
-        steps_s = attrs["steps"] * costs["step"] / 1e3
-        print(f"\n{args.run}: {attrs['steps']} steps in {wall:.0f} s "
-              f"({attrs['neighbor_rebuilds']} rebuilds, {attrs['contact_sublist_refreshes']} "
-              f"refreshes); at the last stage's costs: steps {steps_s / wall:.0%}, rebuilds "
-              f"{rebuild_s / wall:.0%}, refreshes {refresh_s / wall:.0%}, the rest "
-              f"{1 - (steps_s + rebuild_s + refresh_s) / wall:.0%}")
-
+            stored = [dict(g.attrs) for g in fh["runs"].values()]
+        for attrs in stored:
+            wall = float(attrs["wall_time_s"])
+            rebuild_s = attrs["neighbor_rebuilds"] * (costs["jax-md update"]
+                                                      + costs["spring remap"]) / 1e3
+            refresh_s = attrs["contact_sublist_refreshes"] * costs["refresh"] / 1e3
+            steps_s = attrs["steps"] * costs["step"] / 1e3
+            print(f"\n{args.run}, seed {attrs['seed']}: {attrs['steps']} steps in {wall:.0f} s "
+                  f"({attrs['neighbor_rebuilds']} rebuilds, "
+                  f"{attrs['contact_sublist_refreshes']} refreshes); at the last stage's "
+                  f"costs: steps {steps_s / wall:.0%}, rebuilds {rebuild_s / wall:.0%}, "
+                  f"refreshes {refresh_s / wall:.0%}, the rest "
+                  f"{1 - (steps_s + rebuild_s + refresh_s) / wall:.0%}")
 
 if __name__ == "__main__":
     main()
