@@ -11,6 +11,11 @@ Sweep file (TOML)::
     [[point]]            # optional extra explicit points (keys over the base)
     sigma_c_mpa = 400
 
+``[[grid]]`` (an array of grid tables) instead of ``[grid]`` runs the union of their
+products: a family whose one level needs other settings (another time step, say) is a
+second grid, not a list of points.  ``replicas`` is the campaign's: the tables that give
+it must agree.
+
 Executors: ``processes`` (the default on a CPU) runs one pinned, single-threaded worker
 process per core, each run alone at batch width 1, this process writing the store (see
 :mod:`jaxcompact.workers`); ``local`` (the default on a GPU, and whenever a batch width is
@@ -65,23 +70,32 @@ def load_sweep(path: str | Path, overrides: dict[str, Any] | None = None) -> Cam
         raise InputError(source, f"unknown table [{extra[0]}]{suggest(extra[0], tables)} "
                                  "(allowed: [scene], [grid], [[point]])")
     base = dict(data.get("scene", {}))
-    grid = dict(data.get("grid", {}))
-    replicas = grid.pop("replicas", 1)
-    if isinstance(replicas, bool) or not isinstance(replicas, int) or replicas < 1:
-        raise InputError(source, f"[grid] replicas must be an integer >= 1, got {replicas!r}")
-    for key, values in grid.items():
-        if key not in KEYS:
-            raise unknown_key(key, " in [grid]")
-        if not isinstance(values, list) or not values:
-            raise SceneError(key, f"[grid] values must be a non-empty list, got {values!r}")
+    grids = data.get("grid", {})
+    if isinstance(grids, dict):
+        grids = [grids]
+    if not isinstance(grids, list) or not all(isinstance(g, dict) for g in grids):
+        raise InputError(source, "[grid] must be a table, or [[grid]] an array of tables")
+    grids = [dict(g) for g in grids]
+    given = [g.pop("replicas") for g in grids if "replicas" in g]
+    replicas = given[0] if given else 1
+    for value in given:
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise InputError(source, f"[grid] replicas must be an integer >= 1, got {value!r}")
+    if len(set(given)) > 1:
+        raise InputError(source, f"the [[grid]] tables give different replicas: {given}")
+    combos: list[dict[str, Any]] = []
+    for grid in grids:
+        for key, values in grid.items():
+            if key not in KEYS:
+                raise unknown_key(key, " in [grid]")
+            if not isinstance(values, list) or not values:
+                raise SceneError(key, f"[grid] values must be a non-empty list, got {values!r}")
+        if grid:
+            combos += [dict(zip(grid, values, strict=True))
+                       for values in itertools.product(*grid.values())]
     points = data.get("point", [])
     if not isinstance(points, list) or not all(isinstance(p, dict) for p in points):
         raise InputError(source, "[[point]] must be an array of tables")
-    combos: list[dict[str, Any]] = []
-    if grid:
-        keys = list(grid)
-        combos += [dict(zip(keys, values, strict=True))
-                   for values in itertools.product(*grid.values())]
     combos += [dict(p) for p in points]
     if not combos:
         combos = [{}]

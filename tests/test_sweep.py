@@ -564,6 +564,33 @@ def test_sweep_file_expands_grid_replicas_and_points(tmp_path):
     assert all(s.max_steps == 10 and s.n_particles == 40 for s in campaign.scenes)
 
 
+def test_grid_tables_run_the_union_of_their_products(tmp_path):
+    from jaxcompact.sweep import load_sweep
+
+    path = tmp_path / "c.toml"
+    path.write_text(textwrap.dedent("""
+        [scene]
+        n_particles = 40
+        seed = 1
+        [[grid]]
+        alpha_n = [0.05, 0.25]
+        sigma_c_mpa = [0.1, 1.0]
+        replicas = 2
+        [[grid]]
+        alpha_n = [0.75]
+        sigma_c_mpa = [0.1, 1.0, 10.0]
+        dt_factor = [0.05]
+    """))
+    scenes = load_sweep(path).scenes
+    assert len(scenes) == (2 * 2 + 3) * 2
+    by_alpha = {}
+    for s in scenes:
+        by_alpha.setdefault(s.alpha_n, set()).add((s.sigma_c_mpa, s.dt_factor, s.seed))
+    default_dt = Scene.from_dict({}).dt_factor
+    assert by_alpha[0.05] == {(c, default_dt, k) for c in (0.1, 1.0) for k in (1, 2)}
+    assert by_alpha[0.75] == {(c, 0.05, k) for c in (0.1, 1.0, 10.0) for k in (1, 2)}
+
+
 @pytest.mark.parametrize("text, key, message", [
     ("[grid]\nsigma_c_mpa = 1.0\n", "sigma_c_mpa",
      "[grid] values must be a non-empty list, got 1.0"),
@@ -585,6 +612,9 @@ def test_bad_sweep_files_name_the_key(tmp_path, text, key, message):
 
 @pytest.mark.parametrize("text, message", [
     ("[grid]\nreplicas = 0\n", "[grid] replicas must be an integer >= 1, got 0"),
+    ("[[grid]]\nreplicas = 2\n[[grid]]\nreplicas = 3\n",
+     "the [[grid]] tables give different replicas: [2, 3]"),
+    ("grid = 3\n", "[grid] must be a table, or [[grid]] an array of tables"),
     ("[scenes]\nx = 1\n", "unknown table [scenes] (did you mean 'scene'?) (allowed: "
                            "[scene], [grid], [[point]])"),
     ("[scene\n", "not valid TOML: "),
