@@ -21,11 +21,11 @@ Run it on a quiet machine, one pinned single-threaded process:
 from __future__ import annotations
 
 import argparse
-import time
 
 import h5py
 import jax
 import numpy as np
+from contact_sublist import timed
 from large_n_breakdown import soft_point
 
 from jaxcompact import integrate
@@ -35,12 +35,7 @@ from jaxcompact.simulation import Compaction
 
 def median_ms(fn, *args, repeats: int) -> float:
     jax.block_until_ready(fn(*args))  # compiles
-    times = []
-    for _ in range(repeats):
-        started = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - started)
-    return 1e3 * float(np.median(times))
+    return 1e3 * float(np.median([timed(fn, *args) for _ in range(repeats)]))
 
 
 def stage_costs(c: Compaction, repeats: int) -> dict:

@@ -267,7 +267,7 @@ def make_advance(physics: Physics, skin: float, margin: float = CONTACT_MARGIN,
     def advance(state: State, neighbors, params: Params, n_steps):
         TRACES[(physics, skin, 1)] += 1  # runs only when traced: counts compilations
         limit = state.step + n_steps
-        width = fixed_width or contact_width(neighbors.idx.shape[1])
+        width = contact_width(neighbors.idx.shape[1]) if fixed_width is None else fixed_width
         use_sublist = margin > 0 and width < neighbors.idx.shape[1]
 
         def running(s):
