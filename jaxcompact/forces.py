@@ -51,9 +51,24 @@ def _gather(columns, partner):
     return tuple(columns[k][partner] for k in range(3))
 
 
+def slot_sum(values):
+    """Sum (slot, N) over the slots as a chain of adds in slot order.
+
+    XLA:CPU hands ``jnp.sum(axis=0)`` with its fused producers to a library reduction
+    that cost 0.75-0.8 ms for each of the six force and torque sums at N = 17 657 and
+    7 slots (XLA's profile), over half of a step; the chain fuses into one elementwise
+    loop with them.  A step then cost 0.43 (the peers' scene), 0.55 (N = 17 657 on
+    its sub-list) and 0.92 (N = 500, 2000) of the reduction's, interleaved in one
+    process (docs/performance.md)."""
+    total = values[0]
+    for slot in range(1, values.shape[0]):
+        total = total + values[slot]
+    return total
+
+
 def _per_particle(vec):
     """Sum a 3-tuple of (slot, N) arrays over the slots into (N, 3)."""
-    return jnp.stack([jnp.sum(c, axis=0) for c in vec], axis=1)
+    return jnp.stack([slot_sum(c) for c in vec], axis=1)
 
 
 def _apply_law(gap, normal, v_rel, history, params: ContactParams, *, friction: bool,
