@@ -60,6 +60,8 @@ def slot_sum(values):
     loop with them.  A step then cost 0.43 (the peers' scene), 0.55 (N = 17 657 on
     its sub-list) and 0.92 (N = 500, 2000) of the reduction's, interleaved in one
     process (docs/performance.md)."""
+    if values.shape[0] == 0:  # a list with no slots (a lone particle)
+        return jnp.zeros(values.shape[1:], values.dtype)
     total = values[0]
     for slot in range(1, values.shape[0]):
         total = total + values[slot]
