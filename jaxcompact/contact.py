@@ -110,9 +110,15 @@ def norm(vec):
 
 
 def safe_rsqrt(sq):
-    """1/sqrt(sq) where sq > 0, else 0 (one rsqrt instead of a sqrt and a division)."""
+    """1/sqrt(sq) where sq > 0, else 0, as sqrt(sq)/sq.
+
+    XLA:CPU's own rsqrt took 6x a sqrt in float64 and 3x in float32 over a (7, 17 657)
+    array, and XLA turns 1/sqrt into it; a sqrt and a division are not.  A float64 step of
+    the peers' scene cost 0.73 of the rsqrt one (float32 0.99), and sqrt(sq)/sq is the
+    closer to 1/sqrt in float32 (9e-8 against 1.5e-7 of it at most)."""
     positive = sq > 0
-    return jnp.where(positive, jax.lax.rsqrt(jnp.where(positive, sq, 1.0)), 0.0)
+    safe = jnp.where(positive, sq, 1.0)
+    return jnp.where(positive, jnp.sqrt(safe) / safe, 0.0)
 
 
 def contact_law(
