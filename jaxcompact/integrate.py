@@ -182,6 +182,7 @@ CONTACT_MARGIN = 0.05
 #: widened for deformable particles, keep 0.6 of their width (not measured).
 DENSE_SUBLIST_WIDTH = 12
 DENSE_LIST_WIDTH = 32
+NARROW_SUBLIST_WIDTH = 10
 
 
 def contact_width(list_width: int) -> int:
@@ -208,10 +209,21 @@ def contact_sublist(positions, idx, margin, width: int):
     ``sub`` (N, width) the partners (N = none, like the list's padding), and ``over``,
     True when some row has more than ``width`` such partners (then the sub-list is
     incomplete and must not be used)."""
-    n, m = idx.shape
+    return pack_sublist(idx, *within_margin(positions, idx, margin), width)
+
+
+def within_margin(positions, idx, margin):
+    """(keep, place) of the list's slots: whether each is within ``margin`` of contact,
+    and its place among its row's kept slots (M, N); the widest row holds
+    ``place[-1].max() + 1``."""
     gap, _, _, valid = pair_geometry(positions, idx)
     keep = valid & (gap < margin)  # (M, N)
-    place = jnp.cumsum(keep, axis=0, dtype=jnp.int32) - 1
+    return keep, jnp.cumsum(keep, axis=0, dtype=jnp.int32) - 1
+
+
+def pack_sublist(idx, keep, place, width: int):
+    """:func:`contact_sublist` from :func:`within_margin`'s ``keep`` and ``place``."""
+    n, m = idx.shape
     over = jnp.any(place[-1] >= width)
     target = jnp.where(keep & (place < width), place, width)
     rows = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[None, :], (m, n))
@@ -268,6 +280,7 @@ def make_advance(physics: Physics, skin: float, margin: float = CONTACT_MARGIN,
         TRACES[(physics, skin, 1)] += 1  # runs only when traced: counts compilations
         limit = state.step + n_steps
         width = contact_width(neighbors.idx.shape[1]) if fixed_width is None else fixed_width
+        narrow = min(width, NARROW_SUBLIST_WIDTH) if fixed_width is None else width
         use_sublist = margin > 0 and width < neighbors.idx.shape[1]
 
         def running(s):
@@ -285,19 +298,29 @@ def make_advance(physics: Physics, skin: float, margin: float = CONTACT_MARGIN,
 
             def period(carry):
                 s, refreshes, fallbacks = carry
-                sel, inv, sub, over = contact_sublist(s.positions, nbrs.idx, margin, width)
+                keep, place = within_margin(s.positions, nbrs.idx, margin)
                 reference = s.positions
-                over = over | drift_exceeds(s, params, reference, 0.5 * margin)
+                widest = jnp.max(place[-1]) + 1
+                over = (widest > width) | drift_exceeds(s, params, reference, 0.5 * margin)
 
                 def sub_cond(t):
                     return inner_cond(t) & ~drift_exceeds(t, params, reference, 0.5 * margin)
 
-                def with_sublist(s):
-                    t = s._replace(history=springs_to_sublist(s.history, sel))
-                    t = lax.while_loop(sub_cond, lambda t: step(t, sub, params, physics), t)
-                    return t._replace(history=springs_to_list(t.history, inv))
+                def with_sublist(w):
+                    def run(s):
+                        sel, inv, sub, _ = pack_sublist(nbrs.idx, keep, place, w)
+                        t = s._replace(history=springs_to_sublist(s.history, sel))
+                        t = lax.while_loop(sub_cond, lambda t: step(t, sub, params, physics),
+                                           t)
+                        return t._replace(history=springs_to_list(t.history, inv))
+                    return run
 
-                s = lax.cond(over, lambda s: on_full_list(s, nbrs), with_sublist, s)
+                branches = [lambda s: on_full_list(s, nbrs), with_sublist(width)]
+                choice = jnp.where(over, 0, 1)
+                if narrow < width:
+                    branches.append(with_sublist(narrow))
+                    choice = jnp.where(~over & (widest <= narrow), 2, choice)
+                s = lax.switch(choice, branches, s)
                 return s, refreshes + 1, fallbacks + over.astype(jnp.int32)
 
             zero = jnp.asarray(0, jnp.int32)

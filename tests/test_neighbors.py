@@ -173,6 +173,33 @@ def test_contact_sublist_steps_equal_the_full_lists_and_fall_back_when_it_cannot
         assert np.allclose(state.walls, full[0].walls, rtol=0, atol=1e-11)
 
 
+def test_sublist_periods_of_either_width_equal_the_full_lists(monkeypatch):
+    """With the narrow width cut to 3 slots, a squeezed gas starts on the narrow sub-list
+    and ends with rows too crowded for it, whose periods must run on the wider sub-list
+    (a narrow one would drop contacts): the chunk still ends where the full list's does."""
+    import jaxcompact.integrate as integrate
+
+    base = squeezed_gas(skin=0.3, capacity_multiplier=3.0)
+    steps = jnp.asarray(1500)
+    full = make_advance(base.physics, base.skin, 0.0)(base.state, base.neighbors,
+                                                      base.params, steps)[0]
+    make_advance.cache_clear()
+    monkeypatch.setattr(integrate, "NARROW_SUBLIST_WIDTH", 3)
+    try:
+        advance = make_advance(base.physics, base.skin)
+        state, nbrs, info = advance(base.state, base.neighbors, base.params, steps)
+        widest = jax.jit(lambda s, idx: jnp.max(integrate.within_margin(
+            s.positions, idx, integrate.CONTACT_MARGIN)[1][-1]) + 1)
+        # The gas starts on the narrow sub-list and ends too crowded for it.
+        assert int(widest(base.state, base.neighbors.idx)) <= 3
+        assert int(widest(state, nbrs.idx)) > 3
+    finally:
+        make_advance.cache_clear()
+    assert int(info.refreshes) > 20 and int(info.fallbacks) == 0
+    for key in ("positions", "spins", "history", "walls"):
+        assert np.allclose(getattr(state, key), getattr(full, key), rtol=0, atol=1e-10), key
+
+
 @pytest.mark.parametrize("walls", ["fixed"])
 def test_fixed_walls_never_move(walls):
     positions, velocities, box = lattice_gas(seed=4, speed=0.1)
