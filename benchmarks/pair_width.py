@@ -1,7 +1,7 @@
 """Cost of the pair forces against the width of the Dense neighbour list, and what a half
 list would save: the lever "a half neighbour list" of the campaign-throughput work.
 
-    python benchmarks/pair_width.py [--n 500] [--steps 3000] [--repeats 6] [--slot-sum unrolled]
+    python benchmarks/pair_width.py [--n 500] [--steps 3000] [--repeats 6] [--slot-sum reduce]
 
 One real compaction (N = 500, p = 0.1, sigma_e = 1e4, the campaign's walls) runs
 ``--steps`` steps; its list is then evaluated, 1000 force evaluations per timing inside
@@ -9,10 +9,10 @@ one compiled loop, (a) as it is, (b) padded or cut to other widths (cut lists dr
 neighbours: these rows time the width, not the physics), and (c) as a half list that keeps
 each pair once, in row i when (i < j) equals (i + j even), which balances the rows (the
 width is its longest row).  A half list also needs the reaction on each partner, a
-scatter-add over every slot; (d) adds one of that size.  ``--slot-sum unrolled`` sums the
-slots into per-particle forces as a chain of adds instead of XLA's reduce (XLA's CPU
-reduce is far from linear in the width: 4 slots cost 0.4 of 12, 6 and 8 slots more than
-12).  The variants are interleaved and
+scatter-add over every slot; (d) adds one of that size.  ``--slot-sum reduce`` sums the
+slots into per-particle forces with XLA's reduce instead of the package's chain of adds
+(``forces.slot_sum``; XLA's CPU reduce is far from linear in the width: 4 slots cost 0.4
+of 12, 6 and 8 slots more than 12).  The variants are interleaved and
 the medians printed; run it on a quiet machine, one pinned single-threaded process:
 
     XLA_FLAGS="--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1" \\
@@ -22,8 +22,6 @@ the medians printed; run it on a quiet machine, one pinned single-threaded proce
 from __future__ import annotations
 
 import argparse
-import functools
-import operator
 import time
 
 import jax
@@ -54,12 +52,10 @@ def main() -> None:
     parser.add_argument("--n", type=int, default=500)
     parser.add_argument("--steps", type=int, default=3000)
     parser.add_argument("--repeats", type=int, default=6)
-    parser.add_argument("--slot-sum", choices=("reduce", "unrolled"), default="reduce")
+    parser.add_argument("--slot-sum", choices=("chain", "reduce"), default="chain")
     args = parser.parse_args()
-    if args.slot_sum == "unrolled":
-        def slot_sum(c):
-            return functools.reduce(operator.add, [c[s] for s in range(c.shape[0])])
-        forces._per_particle = lambda vec: jnp.stack([slot_sum(c) for c in vec], axis=1)
+    if args.slot_sum == "reduce":
+        forces._per_particle = lambda vec: jnp.stack([jnp.sum(c, axis=0) for c in vec], axis=1)
     scene = Scene.from_dict({
         "n_particles": args.n, "sigma_c_mpa": 0.1, "pressure_mpa": 0.1, "sigma_e_mpa": 1e4,
         "seed": 3, "stop_ratio": 0.0, "max_steps": 10 * args.steps, "wall_adhesion": False,

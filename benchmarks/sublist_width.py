@@ -1,9 +1,9 @@
 """Contact sub-lists of other widths against the default, on a real compaction.
 
     python benchmarks/sublist_width.py [--n 17657] [--stages 3000 20000] [--steps 200]
-        [--widths 10 11 12] [--repeats 5]
+        [--widths 10 11 12] [--repeats 5] [--dtype float64]
 
-The stiffness pair's soft point of ``sweeps/finite_size.toml`` (float64, from a fresh
+The stiffness pair's soft point of ``sweeps/finite_size.toml`` (``--dtype``, from a fresh
 packing) advances to each stage; there the same chunk of steps is timed with the default
 sub-list width (``contact_width`` of the list's width) and with each fixed width, every
 variant compiled on its own and all timed interleaved, as medians over ``--repeats``.  It
@@ -47,9 +47,10 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=200, help="steps timed per stage")
     parser.add_argument("--widths", type=int, nargs="+", default=[10, 11, 12])
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--dtype", default="float64")
     args = parser.parse_args()
-    c = Compaction(soft_point(args.n, "float64"))
-    print(f"N = {args.n}; {args.steps} steps per chunk; medians of {args.repeats}; "
+    c = Compaction(soft_point(args.n, args.dtype))
+    print(f"N = {args.n}, {args.dtype}; {args.steps} steps per chunk; medians of {args.repeats}; "
           f"{jax.devices()[0].platform}")
     print("| step | M | widest row within the margin | variant | sub-lists (fallbacks) | "
           "max dx (d) | ms/step | / default |")
