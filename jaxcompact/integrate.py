@@ -182,6 +182,12 @@ CONTACT_MARGIN = 0.05
 #: widened for deformable particles, keep 0.6 of their width (not measured).
 DENSE_SUBLIST_WIDTH = 12
 DENSE_LIST_WIDTH = 32
+
+#: A period whose widest row fits this many slots runs on a sub-list this narrow instead
+#: (one more compiled step loop): the widest row within the margin held 9-10 partners
+#: at N = 17 657, and a step's cost grows faster than its width once the (slot, N)
+#: arrays leave the core's cache (10 slots: 0.84 of 12 in float32).  A whole N = 17 657
+#: float32 run took 0.90 of the wall time on it, the same end to the bit.
 NARROW_SUBLIST_WIDTH = 10
 
 
@@ -269,9 +275,10 @@ def make_advance(physics: Physics, skin: float, margin: float = CONTACT_MARGIN,
     The springs move to the sub-list's slots and back exactly; the forces are the same sums
     in the same order, so the trajectory equals the full list's to rounding.  A period in
     which some row has more than the sub-list's width within the margin, or a particle
-    would drift margin/2 in one step, runs on the full list instead.  ``width``: the
-    sub-list's slots, None for :func:`contact_width` of the list's width (benchmarks
-    compare others).
+    would drift margin/2 in one step, runs on the full list instead; one whose widest row
+    fits :data:`NARROW_SUBLIST_WIDTH` slots runs on a sub-list that narrow.  ``width``: the
+    sub-list's slots, None for :func:`contact_width` of the list's width and the narrow
+    one below it (benchmarks compare others: a fixed width is the only one).
     """
     half_skin = 0.5 * skin
     fixed_width = width
