@@ -28,8 +28,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
+from step_profile import add_slot_sum_option, apply_slot_sum
 
-from jaxcompact import forces
 from jaxcompact.forces import pair_forces
 from jaxcompact.scene import Scene
 from jaxcompact.simulation import Compaction
@@ -52,10 +52,9 @@ def main() -> None:
     parser.add_argument("--n", type=int, default=500)
     parser.add_argument("--steps", type=int, default=3000)
     parser.add_argument("--repeats", type=int, default=6)
-    parser.add_argument("--slot-sum", choices=("chain", "reduce"), default="chain")
+    add_slot_sum_option(parser)
     args = parser.parse_args()
-    if args.slot_sum == "reduce":
-        forces._per_particle = lambda vec: jnp.stack([jnp.sum(c, axis=0) for c in vec], axis=1)
+    apply_slot_sum(args)
     scene = Scene.from_dict({
         "n_particles": args.n, "sigma_c_mpa": 0.1, "pressure_mpa": 0.1, "sigma_e_mpa": 1e4,
         "seed": 3, "stop_ratio": 0.0, "max_steps": 10 * args.steps, "wall_adhesion": False,

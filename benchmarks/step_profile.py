@@ -42,6 +42,17 @@ from jaxcompact.simulation import Compaction
 RUNTIME = re.compile(r"Thunk|Execute|Pjit|block_until_ready|trace|\$")
 
 
+def add_slot_sum_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--slot-sum", choices=("chain", "reduce"), default="chain",
+                        help="reduce: XLA's reduce instead of forces.slot_sum's chain")
+
+
+def apply_slot_sum(args) -> None:
+    """``--slot-sum reduce``: the slot sums as the package did them before the chain."""
+    if args.slot_sum == "reduce":
+        forces._per_particle = lambda vec: jnp.stack([jnp.sum(c, axis=0) for c in vec], axis=1)
+
+
 def compaction(args) -> tuple[Compaction, object, object]:
     """The scene's compaction, and the state and list a step runs on."""
     if args.scene == "peer":
@@ -76,10 +87,9 @@ def main() -> None:
     parser.add_argument("--stage", type=int, default=3000)
     parser.add_argument("--steps", type=int, default=20)
     parser.add_argument("--top", type=int, default=25)
-    parser.add_argument("--slot-sum", choices=("chain", "reduce"), default="chain")
+    add_slot_sum_option(parser)
     args = parser.parse_args()
-    if args.slot_sum == "reduce":
-        forces._per_particle = lambda vec: jnp.stack([jnp.sum(c, axis=0) for c in vec], axis=1)
+    apply_slot_sum(args)
     c, state, idx = compaction(args)
     step = jax.jit(lambda s, i: integrate.step(s, i, c.params, c.physics))
     shapes = kernel_shapes(step.lower(state, idx).compile().as_text())

@@ -183,18 +183,15 @@ def test_sublist_periods_of_either_width_equal_the_full_lists(monkeypatch):
     steps = jnp.asarray(1500)
     full = make_advance(base.physics, base.skin, 0.0)(base.state, base.neighbors,
                                                       base.params, steps)[0]
-    make_advance.cache_clear()
     monkeypatch.setattr(integrate, "NARROW_SUBLIST_WIDTH", 3)
-    try:
-        advance = make_advance(base.physics, base.skin)
-        state, nbrs, info = advance(base.state, base.neighbors, base.params, steps)
-        widest = jax.jit(lambda s, idx: jnp.max(integrate.within_margin(
-            s.positions, idx, integrate.CONTACT_MARGIN)[1][-1]) + 1)
-        # The gas starts on the narrow sub-list and ends too crowded for it.
-        assert int(widest(base.state, base.neighbors.idx)) <= 3
-        assert int(widest(state, nbrs.idx)) > 3
-    finally:
-        make_advance.cache_clear()
+    # Built outside make_advance's cache, so no later test gets this narrow width.
+    advance = make_advance.__wrapped__(base.physics, base.skin)
+    state, nbrs, info = advance(base.state, base.neighbors, base.params, steps)
+    widest = jax.jit(lambda s, idx: jnp.max(integrate.within_margin(
+        s.positions, idx, integrate.CONTACT_MARGIN)[1][-1]) + 1)
+    # The gas starts on the narrow sub-list and ends too crowded for it.
+    assert int(widest(base.state, base.neighbors.idx)) <= 3
+    assert int(widest(state, nbrs.idx)) > 3
     assert int(info.refreshes) > 20 and int(info.fallbacks) == 0
     for key in ("positions", "spins", "history", "walls"):
         assert np.allclose(getattr(state, key), getattr(full, key), rtol=0, atol=1e-10), key
