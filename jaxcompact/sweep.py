@@ -68,7 +68,7 @@ def load_sweep(path: str | Path, overrides: dict[str, Any] | None = None) -> Cam
     extra = sorted(set(data) - set(tables))
     if extra:
         raise InputError(source, f"unknown table [{extra[0]}]{suggest(extra[0], tables)} "
-                                 "(allowed: [scene], [grid], [[point]])")
+                                 "(allowed: [scene], [grid] or [[grid]], [[point]])")
     base = dict(data.get("scene", {}))
     grids = data.get("grid", {})
     if isinstance(grids, dict):

@@ -541,11 +541,17 @@ def test_batch_axis_is_split_over_two_devices(tmp_path, runs):
 
 
 # --- campaign files and the store (no simulation) ---------------------------------------
-def test_sweep_file_expands_grid_replicas_and_points(tmp_path):
+def sweep_text(tmp_path, text: str, overrides=None):
+    """The campaign of a sweep file with this (indented) text."""
     from jaxcompact.sweep import load_sweep
 
     path = tmp_path / "c.toml"
-    path.write_text(textwrap.dedent("""
+    path.write_text(textwrap.dedent(text))
+    return load_sweep(path, overrides)
+
+
+def test_sweep_file_expands_grid_replicas_and_points(tmp_path):
+    campaign = sweep_text(tmp_path, """
         [scene]
         n_particles = 40
         seed = 5
@@ -556,8 +562,7 @@ def test_sweep_file_expands_grid_replicas_and_points(tmp_path):
         [[point]]
         sigma_c_mpa = 400.0
         pressure_mpa = 0.5
-    """))
-    campaign = load_sweep(path, {"max_steps": 10})
+    """, {"max_steps": 10})
     assert len(campaign.scenes) == (3 * 2 + 1) * 2
     combos = {(s.sigma_c_mpa, s.pressure_mpa, s.seed) for s in campaign.scenes}
     assert (10.0, 0.01, 6) in combos and (400.0, 0.5, 5) in combos
@@ -565,10 +570,7 @@ def test_sweep_file_expands_grid_replicas_and_points(tmp_path):
 
 
 def test_grid_tables_run_the_union_of_their_products(tmp_path):
-    from jaxcompact.sweep import load_sweep
-
-    path = tmp_path / "c.toml"
-    path.write_text(textwrap.dedent("""
+    scenes = sweep_text(tmp_path, """
         [scene]
         n_particles = 40
         seed = 1
@@ -580,8 +582,7 @@ def test_grid_tables_run_the_union_of_their_products(tmp_path):
         alpha_n = [0.75]
         sigma_c_mpa = [0.1, 1.0, 10.0]
         dt_factor = [0.05]
-    """))
-    scenes = load_sweep(path).scenes
+    """).scenes
     assert len(scenes) == (2 * 2 + 3) * 2
     by_alpha = {}
     for s in scenes:
@@ -616,7 +617,7 @@ def test_bad_sweep_files_name_the_key(tmp_path, text, key, message):
      "the [[grid]] tables give different replicas: [2, 3]"),
     ("grid = 3\n", "[grid] must be a table, or [[grid]] an array of tables"),
     ("[scenes]\nx = 1\n", "unknown table [scenes] (did you mean 'scene'?) (allowed: "
-                           "[scene], [grid], [[point]])"),
+                           "[scene], [grid] or [[grid]], [[point]])"),
     ("[scene\n", "not valid TOML: "),
 ])
 def test_bad_sweep_files_name_the_file(tmp_path, text, message):
