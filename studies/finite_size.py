@@ -1,8 +1,8 @@
-"""Tabulate the finite-size series of the protocol study (sweeps/finite_size.toml): the
-stiffness effect against N, and its extrapolation to the reference's N = 17 657.
+"""The tables of docs/protocol.md, "Finite-size series": the stiffness effect against N
+(sweeps/finite_size.toml) and its extrapolation to the reference's N = 17 657.
 
-    python benchmarks/finite_size.py data/finite_size*.h5 [--measure box|bulk]
-        (prints markdown tables)
+    python studies/finite_size.py data/finite_size.h5 data/finite_size_5000.h5 \\
+        data/finite_size_17657.h5 [--measure box|bulk]      (prints markdown tables)
 
 Points (p = 0.1 MPa): the stiffness pair sigma_c = 3.03 MPa at sigma_e = 500 and 2e5 MPa,
 a dense point (sigma_c = 0.023, sigma_e = 1e4) and a plateau point (sigma_c = 118,
@@ -19,7 +19,7 @@ The fits use the sizes below N = 17 657; a pair run at that size is printed besi
 prediction.  Its de_r uses the dense and plateau points run at that size, and where one
 was not run, that point's two extrapolations from the smaller sizes (printed as a range).
 
-    python benchmarks/finite_size.py data/finite_size*.h5 --main-slice data/table1_cpu.h5 \
+    python studies/finite_size.py data/finite_size*.h5 --main-slice data/table1_cpu.h5 \\
         --rate 500=0.9 --rate 17657=0.23
 
 also predicts the cost of a campaign's main slice (p = 0.1 MPa, all sigma_c x sigma_e) at

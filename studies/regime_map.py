@@ -1,5 +1,9 @@
-"""The regime map: which lever puts the particles' aggregation before the walls' arrival,
-and what each regime does to the findings of SPEC section 7.
+"""The tables and the figure of docs/regime.md: which lever puts the particles'
+aggregation before the walls' arrival, and what each regime does to the reference study's
+findings (docs/reproduction.md lists them).
+
+    python studies/regime_map.py table --measure window   # the tables, from data/regime_*.h5
+    python studies/regime_map.py anatomy base agitation_p0   # docs/figures/regime_anatomy.png
 
 Every regime is `sweeps/regime_map.toml` with one lever set (`--set`), in its own file,
 one seed per file.  Two pinned single-threaded processes, one per core, each work through
@@ -7,12 +11,12 @@ a queue of (regime, seed, slice) pieces (QUEUES): the loosest points of every re
 first, then the plateau's fall with p, then the dense point and the stiffness pair, seed 1
 before seed 2.
 
-    python benchmarks/regime_map.py run --worker 0 &    # one per core
-    python benchmarks/regime_map.py run --worker 1 &
-    python benchmarks/regime_map.py run --pieces mass_1e4:2:low agitation_p0:2   # more
-    python benchmarks/regime_map.py merge                 # optional: data/regime_<name>.h5
-    python benchmarks/regime_map.py table [--measure bulk|window]
-    python benchmarks/regime_map.py anatomy base agitation_3p0   # the figure
+    python studies/regime_map.py run --worker 0 &    # one per core
+    python studies/regime_map.py run --worker 1 &
+    python studies/regime_map.py run --pieces mass_1e4:2:low agitation_p0:2   # more
+    python studies/regime_map.py merge                 # optional: data/regime_<name>.h5
+    python studies/regime_map.py table [--measure bulk|window]
+    python studies/regime_map.py anatomy base agitation_3p0   # the figure
 
 `run` is resumable (each piece is a campaign store): rerun it after a stop.
 """
@@ -61,7 +65,7 @@ REGIMES: dict[str, tuple[str, str, list[str]]] = {
                               [f"kinetic_pressure_mpa={2 * P0}", "wall_mass_ratio=384.0"]),
     "agitation_2p0_mass_div4": ("p_k, m_w", "2 p_0, areal / 4",
                                 [f"kinetic_pressure_mpa={2 * P0}", "wall_mass_ratio=24.0"]),
-    # the same regime at N = 2000 (the issue's check of the chosen defaults at two sizes)
+    # the same regime at N = 2000, to check the chosen defaults at a second size
     "agitation_p0_n2000": ("p_k, N", "p_0, N = 2000",
                            [f"kinetic_pressure_mpa={P0}", "n_particles=2000"]),
     # the agitation level that puts sigma_c = 118 on e_0 at N = 500, at N = 2000

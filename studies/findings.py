@@ -1,6 +1,7 @@
-"""The per-finding tables of docs/reproduction.md (SPEC 7) from a campaign's files.
+"""The per-finding tables of docs/reproduction.md (the reference study's findings 1-8,
+one by one) from a campaign's files:
 
-    python benchmarks/findings.py data/table1_configurations_cpu_p0.h5 data/table1_cpu_p0.h5 \\
+    python studies/findings.py data/table1_configurations_cpu_p0.h5 data/table1_cpu_p0.h5 \\
         data/damping_cpu_p0.h5 data/wall_mass_cpu_p0.h5 data/initial_void_cpu_p0.h5
 
 Prints, from the stored runs alone (a run id counts once, the first file's copy, and the

@@ -1,5 +1,12 @@
-"""Issue 28, item 4: d e / d ln sigma_e of a whole compaction on the campaign's protocol,
-four ways, at three points of the main grid (dense, intermediate, plateau; sigma_e = 10^4):
+"""The table of docs/sensitivity.md, "Four estimates at three points of the grid":
+d e / d ln sigma_e of a whole compaction on the campaign's protocol, four ways, at three
+points of the main grid (dense, intermediate, plateau; sigma_e = 10^4).
+
+    jaxcompact sweep sweeps/sensitivity_p0.toml --out data/sensitivity_p0.h5
+    python studies/sensitivity_protocol.py windows --points intermediate plateau --windows 100 1000
+    python studies/sensitivity_protocol.py table
+
+The four estimates:
 
 * the campaign's own differences: e between neighbouring converged sigma_e of the point
   (one seed each) in the campaign store;
@@ -11,9 +18,9 @@ four ways, at three points of the main grid (dense, intermediate, plateau; sigma
   and the windowed estimator summed over the whole compaction
   (`jaxcompact.sensitivity.windowed_slope`).
 
-    python benchmarks/sensitivity_protocol.py windows --cpu 0 --points dense plateau \\
+    python studies/sensitivity_protocol.py windows --cpu 0 --points dense plateau \\
         --windows 100 1000 [--seed 1] [--set KEY=VALUE ...]   # one queue per core
-    python benchmarks/sensitivity_protocol.py table [--campaign data/table1_cpu_p0.h5]
+    python studies/sensitivity_protocol.py table [--campaign data/table1_cpu_p0.h5]
 
 `windows` writes one JSON per (point, window, seed) under data/sensitivity_windows/ and
 skips those already there (resumable).

@@ -1,8 +1,10 @@
-"""How far pathwise derivatives of a compaction mean something: forward-mode AD of the void
-ratio with respect to ln sigma_e against central finite differences of real runs, as a
-function of the horizon.
+"""The tables of docs/sensitivity.md, "How far a pathwise derivative means something" and
+"The horizon, step law against resolved contact timing": forward-mode AD of the void ratio
+with respect to ln sigma_e against central finite differences of real runs, as a function
+of the horizon.
 
-    python benchmarks/sensitivity_horizon.py [--n 200] [--steps 10000] [--every 100]
+    python studies/sensitivity_horizon.py --n 200 --steps 10000 --every 100
+    python studies/sensitivity_horizon.py [--n 200] [--steps 10000] [--every 100]
         [--h 1e-2 1e-3 1e-4 1e-5] [--set KEY=VALUE ...]
 
 --set changes a scene key of every scene (a TOML literal), e.g. the contact timing:

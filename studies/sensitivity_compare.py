@@ -1,9 +1,12 @@
-"""d e / d ln sigma_e three ways on a campaign file: central finite differences between
-neighbouring sigma_e of the campaign (one seed each), the slope implied by the fitted master
-curve, -1/2 (e_max - e_min) d e_r / d ln eta*, and (printed beside them, from
-benchmarks/sensitivity_ensemble.py --sweep) the ensemble slope over seeds at chosen points.
+"""The table of docs/sensitivity.md, "Against the campaign and the master curve":
+d e / d ln sigma_e three ways on a campaign file.
 
-    python benchmarks/sensitivity_compare.py data/table1_cpu.h5 [--include-unconverged]
+    python studies/sensitivity_compare.py data/table1_cpu.h5 [--include-unconverged]
+
+The three: central finite differences between neighbouring sigma_e of the campaign (one
+seed each), the slope implied by the fitted master curve, -1/2 (e_max - e_min) d e_r / d ln
+eta*, and (printed beside them, from studies/sensitivity_ensemble.py --sweep) the ensemble
+slope over seeds at chosen points.
 """
 
 from __future__ import annotations

@@ -1,6 +1,10 @@
-"""What the stop rule, dt_factor, dtype and skin cost in accuracy, and what they save.
+"""The tables of docs/performance.md, "Stop rules" and "Time step, precision, skin", on
+which the campaign files' stop settings rest: what the stop rule, dt_factor, dtype and
+skin cost in accuracy, and what they save.
 
-    python benchmarks/speed_vs_error.py [--n 500] [--max-steps 400000] [--part stop|numerics|all]
+    python studies/speed_vs_error.py --n 500 --max-steps 300000 --part stop
+    python studies/speed_vs_error.py --part numerics
+    python studies/speed_vs_error.py [--n 500] [--max-steps 400000] [--part stop|numerics|all]
 
 Part "stop": one long run per reference scene, sampled every 1000 steps (e, Z, Z+, Z-,
 beta+, beta-, KE/E_el with and without spin energy).  Every stop rule is then evaluated on

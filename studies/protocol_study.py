@@ -1,8 +1,11 @@
-"""Tabulate the protocol study: one row per candidate protocol, the reference's findings
-(SPEC section 7) that decide between them.
+"""The candidates' tables of docs/protocol.md ("Results"; the same measures for the
+campaigns in docs/reproduction.md): one row per candidate protocol, with the measures of
+the reference study's findings 1-4 (docs/reproduction.md) that decide between them.
 
-    python benchmarks/protocol_study.py data/protocol_study.h5 [data/table1_cpu.h5 ...]
-        [--measure box|bulk] [--bootstrap K]   (prints a markdown table)
+    python studies/protocol_study.py data/protocol_study.h5 data/protocol_study_b.h5 \\
+        data/protocol_study_c.h5 data/protocol_study_d.h5 data/table1_cpu.h5 [--measure bulk]
+    python studies/protocol_study.py FILE.h5 [MORE.h5 ...] [--measure box|bulk] [--bootstrap K]
+        (prints a markdown table)
 
 Runs are grouped by the scene keys that define a protocol (wall adhesion, wall friction,
 wall mass, the agitation, the pair damping mass) and, when several files are given, by

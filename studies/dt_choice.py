@@ -1,4 +1,7 @@
-"""Issue 28, item 3: the campaign's time step, chosen by speed against error.
+"""The campaign's time step, chosen by speed against error: the tables of
+docs/contact_timing.md, "Speed against error in a campaign".
+
+    python studies/dt_choice.py run && python studies/dt_choice.py table
 
 Every setting runs `sweeps/dt_choice.toml` (the speed_vs_error points, the stiffness pair
 and the plateau at p = 0.01, three seeds) into its own store, data/dt_choice_<name>.h5.
@@ -7,11 +10,11 @@ floor, and a setting passes at a point when its seed mean of e, Z, Z+ and Z- lie
 that scatter of the reference's mean (the larger of the two settings' standard errors of
 the mean, times two).  The speed is the total steps and wall time to the stop.
 
-    python benchmarks/dt_choice.py run [--settings dt005 dt01 ...] [--seeds 1 2 3]
-    python benchmarks/dt_choice.py run --cpu 0 --settings dt005 &    # or a queue per core
-    python benchmarks/dt_choice.py run --cpu 1 --settings dt01 dt01_resolved dt02_resolved &
-    python benchmarks/dt_choice.py table
-    python benchmarks/dt_choice.py cost [--cpu 0]   # ms per step, side by side (quiet machine)
+    python studies/dt_choice.py run [--settings dt005 dt01 ...] [--seeds 1 2 3]
+    python studies/dt_choice.py run --cpu 0 --settings dt005 &    # or a queue per core
+    python studies/dt_choice.py run --cpu 1 --settings dt01 dt01_resolved dt02_resolved &
+    python studies/dt_choice.py table
+    python studies/dt_choice.py cost [--cpu 0]   # ms per step, side by side (quiet machine)
 
 `run` is resumable (each store is a campaign file) and uses the default sweep (one pinned
 worker per core).  Seeds go in order, every setting's seed 1 before any seed 2.

@@ -1,7 +1,10 @@
-"""The ensemble slope d E[e] / d ln sigma_e of full compactions at a few resolutions h, with
-standard errors over seeds (paired runs), beside the void ratio's seed-to-seed scatter.
+"""The tables of docs/sensitivity.md, "An estimator for a full compaction" (and its
+ensemble point against the campaign): the ensemble slope d E[e] / d ln sigma_e of full
+compactions at a few resolutions h, with standard errors over seeds (paired runs), beside
+the void ratio's seed-to-seed scatter.
 
-    python benchmarks/sensitivity_ensemble.py [--n 200] [--seeds 8] [--h 0.1 0.75]
+    python studies/sensitivity_ensemble.py --n 200 --seeds 8 --h 0.1 0.75
+    python studies/sensitivity_ensemble.py [--n 200] [--seeds 8] [--h 0.1 0.75]
         [--sigma-c 1] [--pressure 0.1] [--sigma-e 1e4] [--batch 16]
         [--sweep sweeps/table1_cpu.toml]
 
