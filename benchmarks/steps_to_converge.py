@@ -3,9 +3,10 @@
     python benchmarks/steps_to_converge.py [--sizes 500 2000] [--max-steps 400000]
         [--stop-rule energy|stationary]
 
-SPEC 4 grid: sigma_c in [2e-3, 4e2] MPa, sigma_e in [5e2, 2e5] MPa, p in [0.01, 1] MPa; the
-centre is (1, 1e4, 0.1).  Prints one row per point: steps, wall time, whether the stop test
-was met, and the final e and Z.  This table sizes the campaigns a machine can run.
+The campaign grid (docs/campaigns.md): sigma_c in [2e-3, 4e2] MPa, sigma_e in [5e2, 2e5]
+MPa, p in [0.01, 1] MPa; the centre is (1, 1e4, 0.1).  Prints one row per point: steps,
+wall time, whether the stop test was met, and the final e and Z.  This table sizes the
+campaigns a machine can run.
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""Closed forms of the contact law: a sphere hitting a fixed wall (SPEC section 3).
+"""Closed forms of the contact law: a sphere hitting a fixed wall (docs/physics.md, "Exact
+sticking threshold of a wall impact").
 
 Reduced units (m = k_n = 1).  In contact the gap obeys
 

@@ -1,4 +1,4 @@
-"""The contact law of SPEC section 2, one pure function for every contact.
+"""The reference study's contact law (docs/physics.md), one pure function for every contact.
 
 Particle-particle and particle-wall contacts call the same :func:`contact_law`; what differs
 between them (geometry, the partner's velocity, whether adhesion acts) is decided by the
@@ -197,7 +197,8 @@ def _spring(normal, v_rel, history, params: ContactParams, touching, f_elastic,
             increment=None):
     """The tangential spring: (f_t, new elongation, its energy).  ``increment`` scales
     this step's elongation increment (the part of the step in contact); None: 1."""
-    # Bring the old spring into the new tangent plane, keeping its length (SPEC 2).
+    # Bring the old spring into the new tangent plane, keeping its length, as the
+    # reference's law does (docs/physics.md).
     old_sq = dot(history, history)
     projected = sub(history, scale(normal, dot(history, normal)))
     length_ratio = safe_sqrt(old_sq) * safe_rsqrt(dot(projected, projected))

@@ -37,7 +37,8 @@ def rotational_energy(state: State, physics: Physics):
 
 
 def kinetic_energy(state: State, params: Params, physics: Physics):
-    """Translational and rotational energy of the particles plus the walls' (SPEC 1)."""
+    """Translational and rotational energy of the particles plus the walls', as the
+    reference's stop test counts it (docs/physics.md)."""
     energy = 0.5 * jnp.sum(state.velocities**2) + rotational_energy(state, physics)
     if physics.moving_walls:
         energy = energy + 0.5 * params.wall_mass * jnp.sum(state.wall_velocities**2)
@@ -107,7 +108,8 @@ def stop_energy(state: State, params: Params):
 
 
 def converged(state: State, params: Params):
-    """The SPEC stop test KE/E_el < stop_ratio (never met with stop_ratio = 0)."""
+    """The reference's stop test KE/E_el < stop_ratio (docs/physics.md; never met with
+    stop_ratio = 0)."""
     return (state.elastic > 0) & (stop_energy(state, params) < params.stop_ratio * state.elastic)
 
 

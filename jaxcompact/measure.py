@@ -588,7 +588,7 @@ def _first_crossing(time: np.ndarray, values: np.ndarray, level: float) -> float
 
 def regime_times(time: ArrayLike, Z: ArrayLike, walls: ArrayLike,
                  diameter: float = 1.0) -> dict[str, float]:
-    """Which comes first: the particles' aggregation or the walls' arrival (SPEC 1).
+    """Which comes first: the particles' aggregation or the walls' arrival (docs/regime.md).
 
     ``aggregation_time`` is the first time Z reaches :data:`AGGREGATED_Z`.
     ``wall_travel_time`` is the first time the walls' mean |displacement| from their start

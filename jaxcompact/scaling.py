@@ -1,6 +1,6 @@
-"""Scaling analysis (SPEC 6): one joint model of the void ratio e, fitted with optax to all
-usable runs at once, with a bootstrap over runs for the confidence intervals, and the
-collapse exponent gamma of e, Z+ and Z-.
+"""The reference study's scaling analysis (docs/analysis.md): one joint model of the void
+ratio e, fitted with optax to all usable runs at once, with a bootstrap over runs for the
+confidence intervals, and the collapse exponent gamma of e, Z+ and Z-.
 
 Joint model.  For a run at (sigma_c, p, sigma_e),
 
@@ -8,13 +8,13 @@ Joint model.  For a run at (sigma_c, p, sigma_e),
     e_max(p) - e_min = Delta_e / (1 + C Delta_e ln(p/p_Delta)),
     e_r = u/(1 + u),   u = 1/s = a x^alpha + b x^beta     (a, b > 0, beta > alpha).
 
-gamma = 1/2 makes x = eta* (SPEC's form exactly); gamma = 0 makes x = eta.  The residual is
+gamma = 1/2 makes x = eta* (the reference's form exactly); gamma = 0 makes x = eta.  The residual is
 in e, where the noise lives (it is additive, about 0.01 between seeds): a fit of ln s of
 pre-computed e_r would turn that noise into decades near both plateaus.  e_min, Delta_e, C,
 the master curve and gamma are fitted together, so no plateau has to be picked by hand and
 a run above the plateau (e_r > 1) is an ordinary residual.
 
-Crossover.  With a, b, alpha, beta fixed the curve is fixed; SPEC's
+Crossover.  With a, b, alpha, beta fixed the curve is fixed; the reference's
 s = 1/[A (x/x_m)^alpha + (1/s_m - A)(x/x_m)^beta] is pinned where the two power laws
 contribute equally, a x_m^alpha = b x_m^beta, so
 
@@ -28,8 +28,9 @@ Z+ and Z- are each fitted as a logistic step in ln x with its own free gamma,
     Z = Z_low + (Z_high - Z_low) / (1 + exp(-k (ln x - ln x_0))),
 
 the one-power-law case of the e model's e_r(x) with free levels: Z+ falls and Z- rises with
-cohesion between two levels (SPEC 7, item 4), and a second power law would add parameters
-that a coordination number's scatter does not pin.
+cohesion between two levels (the reference study's finding 4, docs/reproduction.md), and
+a second power law would add parameters that a coordination number's scatter does not
+pin.
 
 Weights.  Where a point (same parameters, different seeds) has replicates, each of its runs
 is weighted by 1/var, the variance of its replicates pooled with the campaign's pooled
@@ -493,7 +494,7 @@ def fit_joint(sigma_c, pressure, sigma_e, void_ratio, weights=None, p_ref_mpa: f
               level: float = 0.9, seed: int = 0, iterations: int = 400,
               outlier_k: float | None = None) -> tuple[MasterFit, np.ndarray, np.ndarray]:
     """The joint model of e fitted to the given runs.  gamma=None fits the collapse
-    exponent; a number fixes it (0.5: SPEC's eta* form).  C is fixed to 0 when the runs
+    exponent; a number fixes it (0.5: the reference's eta* form).  C is fixed to 0 when the runs
     span one pressure (then it is not identifiable).  Returns (fit, outlier flags, robust
     z of the residuals), the last two per run given."""
     n = len(np.asarray(void_ratio))
@@ -714,14 +715,15 @@ def _point_keys(t, rows) -> list[tuple]:
 def analyse(runs: dict, p_ref_mpa: float = 0.01, include_unconverged: bool = False,
             bootstrap: int = 400, level: float = 0.9, seed: int = 0, measure: str = "box",
             gamma: float | None = None) -> Analysis:
-    """The SPEC 6 analysis of a campaign (runs as from store.read_runs).
+    """The reference study's scaling analysis of a campaign (runs as from store.read_runs;
+    docs/analysis.md).
 
     Flagging (a flagged run is kept in the table and the figures, and left out of the
     fits; `flags` says why):
       failed         the run ended with status "failed";
       not_converged  it hit max_steps before its stop rule (unless include_unconverged);
       deformable     sigma_c/sigma_e > 0.05: overlaps beyond 5 % of d, outside the
-                     rigid-particle scaling (SPEC 4);
+                     rigid-particle scaling (docs/analysis.md);
       outlier        its residual from the joint model of e is an outlier by OUTLIER_RULE.
     Only the main family (runs at the campaign's reference alpha_n, m_w/m and e_i) enters
     the joint model and the Z collapse exponents; the others enter their own collapses.

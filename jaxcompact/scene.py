@@ -30,11 +30,11 @@ RIGID_LIMIT = 0.05
 #: 0.75 x 0.1 = 0.075 its runs kept KE/E_el near 1 to the cap and at high adhesion blew
 #: their boxes out (docs/reproduction.md, finding 7).
 DAMPING_STEP_LIMIT = 0.05
-#: Particle count of the reference study, whose walls weigh 96 m (SPEC section 1).
+#: Particle count of the reference study (Soft Matter 20 (2024) 5296), whose walls weigh 96 m.
 REFERENCE_N = 17657
 
 
-# --- dimensionless groups (SPEC section 3): numbers or numpy arrays alike -------------
+# --- the reference study's dimensionless groups: numbers or numpy arrays alike --------
 def eta(sigma_c, pressure):
     """Cohesion number sigma_c / p."""
     return sigma_c / pressure
@@ -86,7 +86,8 @@ def unknown_key(key: str, where: str = "") -> SceneError:
 
 
 def alpha_from_restitution(restitution: float) -> float:
-    """Damping ratio alpha_n for a nominal restitution coefficient eps_n (SPEC section 2)."""
+    """Damping ratio alpha_n for a nominal restitution coefficient eps_n of the linear
+    damped spring (docs/physics.md)."""
     log_e = math.log(restitution)
     return -log_e / math.sqrt(log_e**2 + math.pi**2)
 
@@ -169,7 +170,8 @@ _ALTERNATIVES = ("restitution", "initial_speed_m_s")
 
 
 def kinetic_pressure(speed_m_s: float, density_kg_m3: float, void_ratio: float) -> float:
-    """Kinetic pressure p_k = rho phi_i v_k^2 [MPa] of particles all moving at v_k (SPEC 1)."""
+    """Kinetic pressure p_k = rho phi_i v_k^2 [MPa] of particles all moving at v_k, the
+    reference's measure of the initial agitation (docs/regime.md)."""
     return density_kg_m3 * speed_m_s**2 / (1.0 + void_ratio) * 1e-6
 
 
@@ -312,7 +314,7 @@ class Scene:
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
-    # --- dimensionless groups (SPEC section 3) -------------------------------------------
+    # --- the reference study's dimensionless groups ----------------------------------------
     @property
     def eta(self) -> float:
         return eta(self.sigma_c_mpa, self.pressure_mpa)

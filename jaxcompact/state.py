@@ -55,9 +55,9 @@ class Params(NamedTuple):
     wall_mass: jnp.ndarray
     dt: jnp.ndarray
     stop_ratio: jnp.ndarray
-    rotation_in_stop: jnp.ndarray  # 1: the stop test counts spin energy (SPEC), 0: it does not
+    rotation_in_stop: jnp.ndarray  # 1: the stop test counts spin energy (the reference's), 0: not
     mu_wall: jnp.ndarray  # friction of particle-wall contacts
-    pair_damping: jnp.ndarray  # sqrt(m_eff/m) of a pair's damping: sqrt(1/2), or 1 (SPEC 2)
+    pair_damping: jnp.ndarray  # sqrt(m_eff/m) of pair damping: sqrt(1/2), or 1 (docs/physics.md)
 
     @classmethod
     def from_scene(cls, scene, dtype) -> Params:

@@ -31,7 +31,7 @@ TRUTHS = {
 
 
 def curve(truth) -> dict[str, float]:
-    """(a, b) of 1/s = a x^alpha + b x^beta from SPEC's pinned crossover: A = 1/(2 s_m)."""
+    """(a, b) of 1/s = a x^alpha + b x^beta from the reference's pinned crossover: A = 1/(2 s_m)."""
     big_a = 1 / (2 * truth["s_m"])
     return {"a": big_a * truth["x_m"] ** -truth["alpha"],
             "b": big_a * truth["x_m"] ** -truth["beta"]}

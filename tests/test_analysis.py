@@ -1,6 +1,6 @@
-"""Campaign analysis (SPEC 6) on a real small campaign (sweeps/quick.toml) and on synthetic
-tables: flagging, e_min, the e_max law's reference-pressure invariance, collapse metrics,
-and the fit / figures / export commands."""
+"""The campaign analysis (docs/analysis.md) on a real small campaign (sweeps/quick.toml)
+and on synthetic tables: flagging, e_min, the e_max law's reference-pressure invariance,
+collapse metrics, and the fit / figures / export commands."""
 
 from __future__ import annotations
 

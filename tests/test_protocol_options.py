@@ -98,7 +98,7 @@ def _head_on(dt_factor, **keys):
                                               ("particle", math.sqrt(2) * ALPHA)])
 def test_binary_restitution_follows_the_damping_mass(mass, alpha_pair):
     """With m_eff = m/2 the pair rebounds with the nominal eps_n = sqrt(0.2); damping with
-    the particle mass gives the pair a damping ratio sqrt(2) alpha_n (SPEC 2)."""
+    the particle mass gives the pair a damping ratio sqrt(2) alpha_n (docs/physics.md)."""
     expected = math.exp(-math.pi * alpha_pair / math.sqrt(1 - alpha_pair**2))
     # 1 %: the damping force still switches on and off with the contact, a first-order
     # error (0.6 % here for the stronger particle-mass damping).

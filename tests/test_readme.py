@@ -22,8 +22,8 @@ def test_the_readme_is_short_and_its_docs_pages_exist():
             "docs/protocol.md", "docs/sensitivity.md"} <= pages
     missing = [page for page in sorted(pages) if not (ROOT / page).is_file()]
     assert missing == []
-    # Nothing that points outside the repository, nor to documents it does not hold.
-    assert "http" not in text and "SPEC" not in text
+    # Nothing that points outside the repository (tests/test_docs.py checks the paths in it).
+    assert "http" not in text
 
 
 def test_the_readme_commands_name_files_that_exist():

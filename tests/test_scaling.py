@@ -1,4 +1,4 @@
-"""The joint fit (SPEC 6) on synthetic campaign files built like a real campaign: the
+"""The joint fit (docs/analysis.md) on synthetic campaign files built like a real campaign: the
 Table-1 grid, e from a known joint model plus additive noise of 0.01 in e (this project's
 seed-to-seed scatter is about 2 % of e), fitted through `jaxcompact fit`.
 

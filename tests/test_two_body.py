@@ -51,8 +51,9 @@ def test_frictional_oblique_collision_conserves_momentum_and_spins_up():
     assert touched
     assert np.allclose(p1, p0, atol=1e-14)
     assert abs(float(sim.state.spins[0, 2]) - 0.02) > 1e-4
-    # SPEC's torque arm is d/2, not the centre-to-contact distance r/2, so angular momentum
-    # changes by the torque (d - r) n x f_t while the pair overlaps: tiny, never zero.
+    # The reference's torque arm is d/2 (docs/physics.md), not the centre-to-contact
+    # distance r/2, so angular momentum changes by the torque (d - r) n x f_t while the pair
+    # overlaps: tiny, never zero.
     assert 0 < np.linalg.norm(l1 - l0) < 1e-2 * np.linalg.norm(l0)
 
 
@@ -89,7 +90,7 @@ def test_head_on_collision_is_symmetric_and_spin_free():
     assert np.allclose(v[0], -v[1], atol=1e-15)
     assert np.allclose(np.asarray(sim.state.spins), 0.0, atol=1e-15)
     # Cohesionless binary restitution: the pair is damped at its reduced mass m/2, so it
-    # rebounds with the nominal eps_n (SPEC 2).
+    # rebounds with the nominal eps_n (docs/physics.md).
     assert abs(v[1, 0]) / 0.05 == pytest.approx(math.sqrt(0.2), rel=1e-2)
 
 

@@ -1,4 +1,4 @@
-"""A sphere hitting a fixed wall against the closed-form damped oscillation (SPEC 3)."""
+"""A sphere hitting a fixed wall against the closed-form damped oscillation (docs/physics.md)."""
 
 import math
 
@@ -27,7 +27,7 @@ def impact(v0, fc, alpha, steps, dt_factor=DT_FACTOR, gap0=GAP0):
     """Gap of a lone sphere (N = 1) to the x_lo wall after each step."""
     positions = [[0.5 + gap0, 5.0, 5.0]]
     velocities = [[-v0, 0.0, 0.0]]
-    # SPEC's wall collision carries f_c: an adhesive wall.
+    # The reference's wall collision carries f_c: an adhesive wall.
     keys = dict(friction=0.0, alpha_n=alpha, dt_factor=dt_factor, wall_adhesion=True,
                 **reduced_fc(fc))
     sim = make_compaction(positions, velocities, [10.0, 10.0, 10.0], **keys)
