@@ -16,7 +16,9 @@ what the finite difference of two ``jaxcompact run``s with ``max_steps = K, stop
 gives.
 
 Pathwise derivatives of a long compaction are not meaningful (contact switching and
-chaos): see docs/sensitivity.md for the measured horizon and the ensemble estimator.
+chaos): see docs/sensitivity.md for the measured horizon.  How the final porosity of full
+compactions depends on a parameter is :func:`ensemble_slope`'s (paired seeds, finite step),
+which ``jaxcompact sensitivity`` runs by default (:func:`ensemble_sensitivity`).
 """
 
 from __future__ import annotations
@@ -53,6 +55,8 @@ PARAMETERS = ("sigma_c", "pressure", "sigma_e")
 #: Horizon (steps) beyond which the CLI warns that pathwise derivatives lose meaning;
 #: measured in docs/sensitivity.md.
 VALIDITY_STEPS = 1000
+#: The scene key each parameter scales.
+ENSEMBLE_KEYS = {"sigma_c": "sigma_c_mpa", "pressure": "pressure_mpa", "sigma_e": "sigma_e_mpa"}
 
 
 def _jax():
@@ -315,17 +319,32 @@ class EnsembleSlope:
     stderr: float
     void_ratio: float          # mean over seeds and both sides
     converged: int             # runs (of 2 x seeds) that met their stop rule
+    # The same paired differences of the packing fraction and of Z.  Z counts contacts, so
+    # its pathwise derivative is zero; the expectation's slope is not.
+    slopes_packing_fraction: list[float]
+    mean_packing_fraction: float
+    stderr_packing_fraction: float
+    packing_fraction: float
+    slopes_Z: list[float]
+    mean_Z: float
+    stderr_Z: float
+    Z: float
+    failed: int                # runs that failed (non-finite energy, crossed walls)
+    steps: list[int]           # per run, in the order (seed, +h), (seed, -h), ...
+    neighbor_rebuilds: int     # over all runs
+    wall_s: float
 
     def to_json(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
 
 def ensemble_slope(scene: Scene, wrt: str, h: float = 0.1, seeds: int = 8,
-                   batch: int = 16) -> EnsembleSlope:
+                   batch: int = 16,
+                   progress: Callable[[Any], None] | None = None) -> EnsembleSlope:
     """d E[e] / d ln(param) of full compactions (to their stop rules): the mean over seeds of
     central differences at a finite step h, each seed run on both sides (common random
     numbers, so the packing-to-packing scatter cancels in each difference).  All 2 x seeds
-    runs go through one refilled batch.
+    runs go through one refilled batch; ``progress(result)`` sees each as it ends.
 
     Pathwise derivatives of a full compaction are dominated by contact switching and chaos;
     this estimator differentiates the expectation instead, at the resolution h (a slope
@@ -337,7 +356,7 @@ def ensemble_slope(scene: Scene, wrt: str, h: float = 0.1, seeds: int = 8,
         raise InputError("h", f"must be > 0, got {h}")
     if seeds < 2:
         raise InputError("seeds", f"needs at least 2 seeds for an error bar, got {seeds}")
-    key = {"sigma_c": "sigma_c_mpa", "pressure": "pressure_mpa", "sigma_e": "sigma_e_mpa"}[wrt]
+    key = ENSEMBLE_KEYS[wrt]
     value = getattr(scene, key)
     if value <= 0:
         raise InputError("--wrt", f"{key} = {value} has no logarithm")
@@ -347,18 +366,96 @@ def ensemble_slope(scene: Scene, wrt: str, h: float = 0.1, seeds: int = 8,
             scenes.append(scene.replace(seed=scene.seed + k,
                                         **{key: value * math.exp(sign * h)}))
     results = {}
-    Batch(scenes, batch, lambda r: results.__setitem__(
-        (r.scene.seed, getattr(r.scene, key) > value), r)).run()
-    slopes = []
-    for k in range(seeds):
-        seed = scene.seed + k
-        plus, minus = results[(seed, True)], results[(seed, False)]
-        slopes.append((plus.scalars["void_ratio"] - minus.scalars["void_ratio"]) / (2 * h))
-    arr = np.asarray(slopes)
-    return EnsembleSlope(wrt, h, [scene.seed + k for k in range(seeds)], slopes,
-                         float(arr.mean()), float(arr.std(ddof=1) / math.sqrt(len(arr))),
-                         float(np.mean([r.scalars["void_ratio"] for r in results.values()])),
-                         int(sum(bool(r.scalars["converged"]) for r in results.values())))
+
+    def done(r):
+        results[(r.scene.seed, getattr(r.scene, key) > value)] = r
+        if progress is not None:
+            progress(r)
+
+    t0 = time.perf_counter()
+    Batch(scenes, batch, done).run()
+    wall_s = time.perf_counter() - t0
+    pairs = [(results[(scene.seed + k, True)], results[(scene.seed + k, False)])
+             for k in range(seeds)]
+    runs = [r for pair in pairs for r in pair]
+
+    def paired(name):
+        slopes = [(plus.scalars[name] - minus.scalars[name]) / (2 * h) for plus, minus in pairs]
+        arr = np.asarray(slopes, np.float64)
+        return ([float(x) for x in slopes], float(arr.mean()),
+                float(arr.std(ddof=1) / math.sqrt(len(arr))),
+                float(np.mean([r.scalars[name] for r in runs])))
+
+    e_slopes, e_mean, e_err, e = paired("void_ratio")
+    phi_slopes, phi_mean, phi_err, phi = paired("packing_fraction")
+    z_slopes, z_mean, z_err, z = paired("Z")
+    return EnsembleSlope(
+        wrt, h, [scene.seed + k for k in range(seeds)], e_slopes, e_mean, e_err, e,
+        int(sum(bool(r.scalars["converged"]) for r in runs)),
+        phi_slopes, phi_mean, phi_err, phi, z_slopes, z_mean, z_err, z,
+        int(sum(r.scalars["status"] == "failed" for r in runs)),
+        [int(r.scalars["steps"]) for r in runs],
+        int(sum(int(r.scalars["neighbor_rebuilds"]) for r in runs)), wall_s)
+
+
+@dataclasses.dataclass
+class EnsembleSensitivity:
+    """The ensemble estimate for several parameters, one :class:`EnsembleSlope` each, as
+    ``jaxcompact sensitivity --mode ensemble`` reports it."""
+    slopes: list[EnsembleSlope]
+    batch: int
+
+    def to_json(self) -> dict[str, Any]:
+        """The pathwise mode's keys (those that do not apply are null) with the standard
+        errors and the ensemble's own."""
+        by = {s.wrt: s for s in self.slopes}
+        runs = [n for s in self.slopes for n in s.steps]
+        wall = sum(s.wall_s for s in self.slopes)
+        return {
+            "wrt": list(by),
+            # Each run stops on its own rule, so there is no one horizon: the mean length.
+            "steps": int(round(float(np.mean(runs)))),
+            "mode": "ensemble",
+            "void_ratio": float(np.mean([s.void_ratio for s in self.slopes])),
+            "derivative": {p: s.mean for p, s in by.items()},
+            "stderr": {p: s.stderr for p, s in by.items()},
+            "packing_fraction": float(np.mean([s.packing_fraction for s in self.slopes])),
+            "derivative_packing_fraction": {p: s.mean_packing_fraction for p, s in by.items()},
+            "stderr_packing_fraction": {p: s.stderr_packing_fraction for p, s in by.items()},
+            "Z": float(np.mean([s.Z for s in self.slopes])),
+            "derivative_Z": {p: s.mean_Z for p, s in by.items()},
+            "stderr_Z": {p: s.stderr_Z for p, s in by.items()},
+            # In units of one full compaction: the ensemble is its runs.
+            "cost_vs_forward": float(len(runs)),
+            "forward_s": wall / len(runs),
+            "derivative_s": wall,
+            "compile_s": None,
+            "peak_memory_mb": None,
+            "forward_memory_mb": None,
+            "neighbor_rebuilds": sum(s.neighbor_rebuilds for s in self.slopes),
+            "h": self.slopes[0].h,
+            "seeds": self.slopes[0].seeds,
+            "batch": self.batch,
+            "slopes": {p: s.slopes for p, s in by.items()},
+            "runs": len(runs),
+            "converged": sum(s.converged for s in self.slopes),
+            "failed": sum(s.failed for s in self.slopes),
+        }
+
+
+def ensemble_sensitivity(scene: Scene, wrt: list[str], h: float, seeds: int,
+                         batch: int | None = None,
+                         progress: Callable[[Any], None] | None = None
+                         ) -> EnsembleSensitivity:
+    """:func:`ensemble_slope` for each parameter of ``wrt`` in turn (2 x seeds full
+    compactions each).  ``batch`` None: width 1 on a CPU backend, where a run alone steps
+    faster than a member of a batch, 16 otherwise (a GPU), as a sweep chooses."""
+    if batch is None:
+        batch = 1 if _jax().default_backend() == "cpu" else 16
+    if batch < 1:
+        raise InputError("--batch", f"must be >= 1, got {batch}")
+    return EnsembleSensitivity([ensemble_slope(scene, p, h, seeds, batch, progress)
+                                for p in dict.fromkeys(wrt)], batch)
 
 
 @dataclasses.dataclass
