@@ -221,21 +221,80 @@ def _ids(campaign):
     return [run_id(scene) for scene in campaign.scenes]
 
 
+#: The parameters ``sensitivity`` differentiates by and the scene keys they scale
+#: (jaxcompact.sensitivity.PARAMETERS and ENSEMBLE_KEYS, here so that a wrong name is
+#: refused before JAX loads).
+SENSITIVITY_KEYS = {"sigma_c": "sigma_c_mpa", "pressure": "pressure_mpa",
+                    "sigma_e": "sigma_e_mpa"}
+SENSITIVITY_PARAMETERS = tuple(SENSITIVITY_KEYS)
+#: The ensemble's defaults.  h = 0.75 is a slope over a factor 4.5 in the parameter, the
+#: spacing of the reference campaign's sigma_e grid; at h = 0.1 eight seeds gave a standard
+#: error as large as the slope itself (docs/sensitivity.md).
+ENSEMBLE_SEEDS = 8
+ENSEMBLE_H = 0.75
+#: One line per mode for --help: which question each answers.
+SENSITIVITY_MODES = (
+    ("ensemble", "how the final porosity depends on the parameter"),
+    ("forward", "the derivative after exactly --steps steps (early flight)"),
+    ("reverse", "the same as forward, by jax.grad (memory ~ sqrt(steps))"),
+)
+
+
+def _sensitivity_input(args, scene) -> list[str]:
+    """Every option checked against the mode before JAX loads; the parameters to use."""
+    wrt = list(dict.fromkeys(args.wrt or ["sigma_e"]))
+    for name in wrt:
+        if name not in SENSITIVITY_PARAMETERS:
+            raise InputError("--wrt", f"must be one of {', '.join(SENSITIVITY_PARAMETERS)}, "
+                                      f"got {name!r}")
+    for name in wrt:
+        if getattr(scene, SENSITIVITY_KEYS[name]) <= 0:
+            raise InputError("--wrt", f"{name} = 0 has no logarithm"
+                             + (" (adhesion is switched off)" if name == "sigma_c" else ""))
+    if args.mode == "ensemble":
+        if args.steps is not None:
+            raise InputError("--steps", "applies to --mode forward or reverse (a derivative "
+                                        "after a fixed number of steps); the ensemble runs "
+                                        "each compaction to its stop rule (cap it with --set "
+                                        "max_steps=...)")
+        if args.seeds is not None and args.seeds < 2:
+            raise InputError("--seeds", f"needs at least 2 seeds for a standard error, got "
+                                        f"{args.seeds}")
+        if args.h is not None and not (math.isfinite(args.h) and args.h > 0):
+            raise InputError("--h", f"must be a finite step > 0 in ln(parameter), got "
+                                    f"{args.h}")
+        if args.batch is not None and args.batch < 1:
+            raise InputError("--batch", f"must be >= 1, got {args.batch}")
+    else:
+        for flag, value in (("--seeds", args.seeds), ("--h", args.h), ("--batch", args.batch)):
+            if value is not None:
+                raise InputError(flag, "applies to --mode ensemble")
+        if args.steps is not None and args.steps < 1:
+            raise InputError("--steps", f"must be >= 1, got {args.steps}")
+    if args.json and not Path(args.json).parent.exists():
+        raise InputError("--json", f"directory {Path(args.json).parent} does not exist")
+    return wrt
+
+
 def cmd_sensitivity(args) -> int:
     import json
 
     scene = load_scene(args.scene, parse_overrides(args.set))
-    steps = args.steps
-    if steps < 1:
-        raise InputError("--steps", f"must be >= 1, got {steps}")
-    if args.json and not Path(args.json).parent.exists():
-        raise InputError("--json", f"directory {Path(args.json).parent} does not exist")
-    from .sensitivity import PARAMETERS, VALIDITY_STEPS, sensitivity
+    wrt = _sensitivity_input(args, scene)
+    if args.mode == "ensemble":
+        out = _sensitivity_ensemble(args, scene, wrt)
+    else:
+        out = _sensitivity_pathwise(args, scene, wrt)
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=2) + "\n")
+        print(f"written     {args.json}")
+    return 0
 
-    wrt = args.wrt or ["sigma_e"]
-    for name in wrt:
-        if name not in PARAMETERS:
-            raise InputError("--wrt", f"must be one of {', '.join(PARAMETERS)}, got {name!r}")
+
+def _sensitivity_pathwise(args, scene, wrt) -> dict:
+    from .sensitivity import VALIDITY_STEPS, sensitivity
+
+    steps = 1000 if args.steps is None else args.steps
     if steps > VALIDITY_STEPS:
         print(f"warning: beyond about {VALIDITY_STEPS} steps pathwise derivatives of a "
               "compaction are dominated by contact switching and chaos (docs/sensitivity.md)",
@@ -248,12 +307,65 @@ def cmd_sensitivity(args) -> int:
     for name in result.wrt:
         print(f"  d e / d ln {name:<9s} = {out['derivative'][name]: .6e}   "
               f"d phi / d ln {name:<9s} = {out['derivative_packing_fraction'][name]: .6e}")
+    # The number answers a narrower question than the command's name suggests: say so
+    # beside it, not only in the docs.
+    print(f"horizon: the derivative after exactly {steps} steps, the early flight before\n"
+          "         most particles meet, not the final packing; for how the final porosity\n"
+          "         depends on a parameter use --mode ensemble")
     print(f"cost {out['cost_vs_forward']:.2f} x a forward run ({out['derivative_s']:.3g} s), "
           f"peak memory {out['peak_memory_mb']:.1f} MB (forward {out['forward_memory_mb']:.1f})")
-    if args.json:
-        Path(args.json).write_text(json.dumps(out, indent=2) + "\n")
-        print(f"written     {args.json}")
-    return 0
+    return out
+
+
+def _sensitivity_ensemble(args, scene, wrt) -> dict:
+    from .sensitivity import ensemble_sensitivity
+
+    seeds = ENSEMBLE_SEEDS if args.seeds is None else args.seeds
+    h = ENSEMBLE_H if args.h is None else args.h
+    total = 2 * seeds * len(wrt)
+    print(f"jaxcompact sensitivity: N = {scene.n_particles}, ensemble mode, d/d ln of "
+          f"{', '.join(wrt)}: {total} full compactions (2 x {seeds} seeds"
+          f"{' x ' + str(len(wrt)) + ' parameters' if len(wrt) > 1 else ''}), each to its stop "
+          f"rule or max_steps = {scene.max_steps}", file=sys.stderr)
+    finished = [0]
+
+    def progress(result):
+        finished[0] += 1
+        s, r = result.scene, result.scalars
+        # A run differs from the scene in the one parameter it moves.
+        name = next(p for p in wrt
+                    if getattr(s, SENSITIVITY_KEYS[p]) != getattr(scene, SENSITIVITY_KEYS[p]))
+        up = getattr(s, SENSITIVITY_KEYS[name]) > getattr(scene, SENSITIVITY_KEYS[name])
+        print(f"  run {finished[0]}/{total}: {name} x e^({'+' if up else '-'}{h:g}), seed "
+              f"{s.seed}: e = {r['void_ratio']:.5f} after {r['steps']} steps "
+              f"({r['stop_reason']}, {r['wall_time_s']:.0f} s)", file=sys.stderr, flush=True)
+
+    result = ensemble_sensitivity(scene, wrt, h, seeds, args.batch, progress)
+    out = result.to_json()
+    print(f"mean void ratio of {out['runs']} full compactions: {out['void_ratio']:.6g} "
+          f"({out['converged']} converged, mean {out['steps']} steps)")
+    print((f"{'d / d ln':<10s}" + "".join(f"  {head:<21s}" for head in ("e", "phi", "Z")))
+          .rstrip())
+    for name in out["wrt"]:
+        print(f"{name:<10s}" + "".join(
+            f"  {out[key][name]: .3e} +- {out[err][name]:.1e}" for key, err in (
+                ("derivative", "stderr"),
+                ("derivative_packing_fraction", "stderr_packing_fraction"),
+                ("derivative_Z", "stderr_Z"))))
+    print(f"the mean over {seeds} seeds ({scene.seed}-{scene.seed + seeds - 1}) of paired slopes, "
+          f"each seed run at\nthe parameter x e^(+-{h:g}) (a factor {math.exp(2 * h):.3g}); +- "
+          "one standard error over the seeds")
+    print(f"cost {out['runs']} full compactions, {out['derivative_s']:.3g} s (batch width "
+          f"{out['batch']})")
+    capped = out["runs"] - out["converged"] - out["failed"]
+    if capped:
+        print(f"warning: {capped} of {out['runs']} runs reached max_steps before their stop "
+              "rule: their void ratios are of the state there, not of a final packing (raise "
+              "max_steps with --set)", file=sys.stderr)
+    if out["failed"]:
+        print(f"warning: {out['failed']} run(s) failed: the slopes of their seeds are NaN",
+              file=sys.stderr)
+    return out
 
 
 #: show's default table: (header, attribute, width, format).  Each column is as wide as
@@ -611,26 +723,53 @@ def build_parser() -> argparse.ArgumentParser:
                             "may repeat: values of one key are alternatives, different keys "
                             "must all hold), e.g. one N per process")
     sweep.set_defaults(func=cmd_sweep)
+    modes = "\n".join(f"  {name + (' (default)' if name == 'ensemble' else ''):<20s}{text}"
+                      for name, text in SENSITIVITY_MODES)
     sens = sub.add_parser(
-        "sensitivity", help="derivatives of the void ratio with respect to ln parameters",
+        "sensitivity", help="how the void ratio depends on ln sigma_e, ln sigma_c or ln p",
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        description=_para("Differentiate the void ratio (and packing fraction) after "
-                          "exactly --steps steps with respect to the log of sigma_e, sigma_c "
-                          "or the pressure, through the compiled simulation (forward: "
-                          "jax.jvp, memory as a forward run; reverse: jax.grad through a "
-                          "checkpointed scan, memory ~ sqrt(steps)). Physical inputs other "
-                          "than the named parameter are held fixed, so the result equals the "
-                          "central difference of two 'jaxcompact run's with max_steps = STEPS "
-                          "and stop_ratio = 0. Exit code 2: bad input."),
+        description=_para("How the void ratio (and packing fraction and Z) depends on the log "
+                          "of sigma_e, sigma_c or the pressure, the other physical inputs held "
+                          "fixed. Which mode answers which question:") + "\n" + modes
+        + "\n\n" + _para(
+            "ensemble: d E[e] / d ln(parameter) of full compactions, each run to its stop "
+            "rule: for each of --seeds seeds the same packing is run at the parameter x "
+            "e^(+h) and x e^(-h), and the slopes of these pairs are averaged, with a "
+            "standard error over the seeds. Its cost is 2 x seeds full compactions per "
+            "parameter (16 by default): measured on a shared 2-core CPU, about 5 minutes at "
+            "N = 200 and 8-25 minutes at N = 500.")
+        + "\n\n" + _para(
+            "forward, reverse: the pathwise derivative after exactly --steps steps, through "
+            "the compiled simulation (forward: jax.jvp, about 3 forward runs of --steps steps, "
+            "memory as one; reverse: jax.grad through a checkpointed scan, 11-14 forward "
+            "runs, memory ~ sqrt(steps)). It equals the central difference of two "
+            "'jaxcompact run's with max_steps = STEPS and stop_ratio = 0, and loses meaning "
+            "beyond a few hundred to a thousand steps, once contacts switch: the flight "
+            "before the particles meet, not where a compaction ends.")
+        + "\n\n" + _para("Exit code 2: bad input."),
         epilog="Scene keys:\n" + scene_help)
     sens.add_argument("scene", help="scene TOML file")
     sens.add_argument("--wrt", action="append", default=[],
                       help="sigma_e (default), sigma_c or pressure; may repeat")
-    sens.add_argument("--steps", type=int, default=1000, help="horizon in steps (default 1000)")
-    sens.add_argument("--mode", choices=("forward", "reverse"), default="forward")
+    sens.add_argument("--mode", choices=[name for name, _ in SENSITIVITY_MODES],
+                      default="ensemble", help="ensemble (default), forward or reverse (above)")
+    sens.add_argument("--seeds", type=int, default=None, metavar="K",
+                      help=f"ensemble: seeds, from the scene's seed on (default "
+                           f"{ENSEMBLE_SEEDS}, at least 2)")
+    sens.add_argument("--h", type=float, default=None, metavar="H",
+                      help=f"ensemble: the step in ln(parameter), the slope's resolution "
+                           f"(default {ENSEMBLE_H}: a factor e^(2H) = "
+                           f"{math.exp(2 * ENSEMBLE_H):.2f} between a pair's runs)")
+    sens.add_argument("--batch", type=int, default=None, metavar="B",
+                      help="ensemble: slots per compiled batch (default 1 on a CPU, 16 on a "
+                           "GPU)")
+    sens.add_argument("--steps", type=int, default=None,
+                      help="forward, reverse: the horizon in steps (default 1000)")
     sens.add_argument("--json", default=None, metavar="OUT.json",
                       help="write the result (keys wrt, steps, mode, void_ratio, derivative, "
-                           "cost_vs_forward, peak_memory_mb, ...)")
+                           "cost_vs_forward, peak_memory_mb, ...; the ensemble adds stderr, "
+                           "stderr_packing_fraction, stderr_Z, h, seeds, slopes, runs, "
+                           "converged)")
     _add_set(sens, "override a scene key (TOML literal), may repeat")
     sens.set_defaults(func=cmd_sensitivity)
     for name, text, func in (

@@ -149,22 +149,23 @@ def test_overlap_derivatives_match_the_closed_form(ratio):
         assert errors[1][k] < 0.7 * errors[0][k], (k, errors)  # the dt error, shrinking
 
 
-def test_cli_sensitivity_writes_the_json_keys(tmp_path):
+def test_cli_sensitivity_pathwise_writes_the_json_keys_and_its_horizon(tmp_path, capsys):
     from jaxcompact.cli import main
 
     scene = tmp_path / "s.toml"
     scene.write_text("[scene]\nn_particles = 12\nsigma_c_mpa = 1.0\nstop_ratio = 0.0\n")
     out = tmp_path / "s.json"
-    assert main(["sensitivity", str(scene), "--wrt", "sigma_e", "--steps", "40",
-                 "--json", str(out)]) == 0
+    assert main(["sensitivity", str(scene), "--mode", "forward", "--wrt", "sigma_e",
+                 "--steps", "40", "--json", str(out)]) == 0
     data = json.loads(out.read_text())
     for key in ("wrt", "steps", "mode", "void_ratio", "derivative", "cost_vs_forward",
                 "peak_memory_mb"):
         assert key in data
     assert data["steps"] == 40 and data["wrt"] == ["sigma_e"] and data["mode"] == "forward"
     assert set(data["derivative"]) == {"sigma_e"}
-    assert main(["sensitivity", str(scene), "--wrt", "mu"]) == 2
-    assert main(["sensitivity", str(scene), "--steps", "0"]) == 2
+    printed = " ".join(capsys.readouterr().out.split())
+    assert "the derivative after exactly 40 steps, the early flight" in printed
+    assert "not the final packing" in printed and "--mode ensemble" in printed
 
 
 def test_sigma_c_zero_has_no_log_derivative():
@@ -175,19 +176,104 @@ def test_sigma_c_zero_has_no_log_derivative():
     assert str(err.value) == "--wrt: sigma_c = 0 has no logarithm (adhesion is switched off)"
 
 
-def test_ensemble_slope_is_the_mean_of_paired_differences():
+# A tiny ensemble shared by the estimator's test and the command's (one compilation).
+ENSEMBLE_SCENE = {"n_particles": 20, "sigma_c_mpa": 1.0, "pressure_mpa": 1.0, "seed": 2,
+                  "stop_ratio": 0.0, "max_steps": 400}
+ENSEMBLE_ARGS = {"wrt": "pressure", "h": 0.2, "seeds": 2, "batch": 4}
+
+
+@pytest.fixture(scope="module")
+def paired():
     from jaxcompact.sensitivity import ensemble_slope
+
+    scene = Scene.from_dict(ENSEMBLE_SCENE)
+    return scene, ensemble_slope(scene, **ENSEMBLE_ARGS)
+
+
+def test_ensemble_slope_is_the_mean_of_paired_differences(paired):
     from jaxcompact.simulation import Compaction
 
-    scene = Scene.from_dict({"n_particles": 20, "sigma_c_mpa": 1.0, "pressure_mpa": 1.0,
-                             "seed": 2, "stop_ratio": 0.0, "max_steps": 400})
-    out = ensemble_slope(scene, "pressure", h=0.2, seeds=2, batch=4)
+    scene, out = paired
     for seed, slope in zip(out.seeds, out.slopes, strict=True):
         e = [Compaction(scene.replace(seed=seed, pressure_mpa=math.exp(s * 0.2))).run()
              .scalars["void_ratio"] for s in (1, -1)]
         assert slope == pytest.approx((e[0] - e[1]) / 0.4, rel=1e-9, abs=1e-12)
     assert out.mean == pytest.approx(np.mean(out.slopes))
     assert out.slopes[0] < 0 and out.slopes[1] < 0  # more pressure, denser
+    assert out.mean_packing_fraction > 0 and len(out.steps) == 4
+
+
+def test_cli_ensemble_mode_is_ensemble_slope(paired, tmp_path, capsys):
+    from jaxcompact.cli import main
+    from jaxcompact.sensitivity import Sensitivity
+
+    scene, direct = paired
+    toml = tmp_path / "s.toml"
+    toml.write_text("[scene]\n" + "".join(f"{k} = {v}\n" for k, v in ENSEMBLE_SCENE.items()))
+    out = tmp_path / "e.json"
+    # No --mode: the ensemble is the default.
+    assert main(["sensitivity", str(toml), "--wrt", "pressure", "--h", "0.2", "--seeds", "2",
+                 "--batch", "4", "--json", str(out)]) == 0
+    data = json.loads(out.read_text())
+    assert data["mode"] == "ensemble" and data["wrt"] == ["pressure"]
+    # The same runs, so the same numbers to the bit.
+    assert data["derivative"] == {"pressure": direct.mean}
+    assert data["stderr"] == {"pressure": direct.stderr}
+    assert data["slopes"] == {"pressure": direct.slopes}
+    assert data["void_ratio"] == direct.void_ratio
+    assert data["derivative_packing_fraction"] == {"pressure": direct.mean_packing_fraction}
+    assert data["stderr_packing_fraction"] == {"pressure": direct.stderr_packing_fraction}
+    assert data["derivative_Z"] == {"pressure": direct.mean_Z}
+    assert data["stderr_Z"] == {"pressure": direct.stderr_Z}
+    assert data["seeds"] == direct.seeds == [2, 3] and data["h"] == 0.2
+    assert data["runs"] == 4 and data["converged"] == direct.converged
+    assert data["steps"] == round(np.mean(direct.steps))
+    assert data["stderr"]["pressure"] > 0
+    # Every key of the pathwise mode is there (null where it does not apply).
+    pathwise = Sensitivity(["pressure"], 1, "forward",
+                           {"void_ratio": 0.0, "packing_fraction": 0.0, "Z": 0.0},
+                           {"void_ratio": {"pressure": 0.0},
+                            "packing_fraction": {"pressure": 0.0}},
+                           1.0, 1.0, 0.0, 0.0, 0.0, 0).to_json()
+    assert set(pathwise) <= set(data)
+    captured = capsys.readouterr()
+    assert f"pressure    {direct.mean: .3e} +- {direct.stderr:.1e}" in captured.out
+    assert "run 4/4" in captured.err
+    if direct.converged < 4:
+        assert "reached max_steps before their stop rule" in captured.err
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--seeds", "1"], "--seeds: needs at least 2 seeds for a standard error, got 1"),
+    (["--h", "0"], "--h: must be a finite step > 0 in ln(parameter), got 0.0"),
+    (["--h", "-0.1"], "--h: must be a finite step > 0 in ln(parameter), got -0.1"),
+    (["--h", "nan"], "--h: must be a finite step > 0 in ln(parameter), got nan"),
+    (["--batch", "0"], "--batch: must be >= 1, got 0"),
+    (["--wrt", "mu"], "--wrt: must be one of sigma_c, pressure, sigma_e, got 'mu'"),
+    (["--wrt", "sigma_c", "--set", "sigma_c_mpa=0.0"],
+     "--wrt: sigma_c = 0 has no logarithm (adhesion is switched off)"),
+    (["--steps", "500"], "--steps: applies to --mode forward or reverse"),
+    (["--mode", "forward", "--seeds", "4"], "--seeds: applies to --mode ensemble"),
+    (["--mode", "reverse", "--h", "0.5"], "--h: applies to --mode ensemble"),
+    (["--mode", "forward", "--steps", "0"], "--steps: must be >= 1, got 0"),
+    (["--json", "/nonexistent-dir/x.json"], "--json: directory /nonexistent-dir does not exist"),
+])
+def test_cli_sensitivity_refuses_bad_input(tmp_path, capsys, args, message):
+    from jaxcompact.cli import main
+
+    scene = tmp_path / "s.toml"
+    scene.write_text("[scene]\nn_particles = 12\nsigma_c_mpa = 1.0\n")
+    assert main(["sensitivity", str(scene), *args]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("jaxcompact: error: " + message), err
+    assert len(err.splitlines()) == 1
+
+
+def test_cli_knows_the_parameters_of_the_estimators():
+    from jaxcompact import cli, sensitivity
+
+    assert cli.SENSITIVITY_PARAMETERS == sensitivity.PARAMETERS
+    assert cli.SENSITIVITY_KEYS == sensitivity.ENSEMBLE_KEYS
 
 
 def test_the_first_window_of_the_windowed_estimator_is_the_pathwise_derivative(
