@@ -78,6 +78,10 @@ class Member:
         self.fallbacks = compaction.sublist_fallbacks
         self.target = 0
         self.needs_wide = False  # it outran the batch's skin, which was widened for it
+        # Its energy test was met while e still moved: the compiled loop no longer stops
+        # it there (its stop_ratio is 0 in the batch's params), the host tests it instead.
+        self.held = False
+        self.widenings = 0  # times the skin was widened for it
 
 
 def _stack(trees):
@@ -294,10 +298,13 @@ class Batch:
         """Double the batch's skin (like a single run); members that outrun even the widest
         skin fail and the others go on."""
         if self.skin >= system.MAX_SKIN:
+            # The step the member reached when it outran the skin, not its last sample's:
+            # a violent run fails inside its first chunk.
+            steps = np.asarray(self.states.step)
             for i in np.flatnonzero(too_fast):
                 member = self.members[i]
                 if member is not None:
-                    step = int(member.samples[-1]["step"])
+                    step = int(steps[i])
                     self._finish(i, "failed",
                                  f"at step {step} a particle moves more than skin/2 = "
                                  f"{self.skin / 2:g} d in one step even with the widest "
@@ -306,6 +313,7 @@ class Batch:
         for i in np.flatnonzero(too_fast):
             if self.members[i] is not None:
                 self.members[i].needs_wide = True
+                self.members[i].widenings += 1
         self.skin = min(2.0 * self.skin, system.MAX_SKIN)
         self.skin_increases += 1
         self.neighbor_fns = self._make_fns(self.box0, self.skin, self.capacity_multiplier)
@@ -314,19 +322,41 @@ class Batch:
         print(f"notice: a particle moved more than half the skin in one step; {self._whose} "
               f"skin widened to {self.skin:g} d", file=sys.stderr)
 
+    def _calm(self, i: int) -> bool:
+        """Has member i's violent phase passed?  True when its largest one-step drift, of a
+        particle or a wall, is below a quarter of the scenes' own skin: half the drift at
+        which a fresh list at that skin is outrun, so that narrowing does not flip back at
+        once.  Measured on sigma_c/sigma_e = 0.24 at N = 500: the collapse is over within
+        its first thousand steps, and the rest of the run on a 1.6 d skin cost 30x a step."""
+        state = _row(self.states, i)
+        params = _row(self.params, i)
+        dt = float(params.dt)
+        drift = dt * (np.asarray(state.velocities, np.float64)
+                      + 0.5 * dt * np.asarray(state.forces, np.float64))
+        largest = float(np.sqrt(np.max(np.sum(drift**2, axis=-1))))
+        if self.physics.moving_walls:
+            wall = dt * (np.asarray(state.wall_velocities, np.float64) + 0.5 * dt
+                         * np.asarray(state.wall_forces, np.float64) / float(params.wall_mass))
+            largest = max(largest, float(np.max(np.abs(wall))))
+        return largest < 0.25 * self.base_skin
+
     def _narrow_skin(self) -> None:
-        """Back to the scenes' own skin once every member that needed a wider one has left:
-        a wide skin multiplies every member's pair work, about as (1 + skin)^3, and the
-        slots are refilled with runs that do not need it."""
-        if self.skin == self.base_skin or self.states is None or self.running == 0 or any(
-                m is not None and m.needs_wide for m in self.members):
+        """Back to the scenes' own skin once every member that needed a wider one has left
+        or calmed down (:meth:`_calm`): a wide skin multiplies every member's pair work,
+        about as (1 + skin)^3.  A member that outruns the narrow skin again widens it again."""
+        if self.skin == self.base_skin or self.states is None or self.running == 0:
+            return
+        for i, member in enumerate(self.members):
+            if member is not None and member.needs_wide and self._calm(i):
+                member.needs_wide = False
+        if any(m is not None and m.needs_wide for m in self.members):
             return
         self.skin = self.base_skin
         self.neighbor_fns = self._make_fns(self.box0, self.skin, self.capacity_multiplier)
         self.advance = self._make_advance(self.physics, self.skin, self.width)
         self._reallocate(grow=False)
-        print(f"notice: the runs that needed a wider skin have left; {self._whose} skin is "
-              f"back to {self.skin:g} d", file=sys.stderr)
+        print(f"notice: the runs that needed a wider skin have left or calmed down; "
+              f"{self._whose} skin is back to {self.skin:g} d", file=sys.stderr)
 
     # --- host loop --------------------------------------------------------------------
     def _snapshots(self, which) -> dict[int, dict[str, Any]]:
@@ -359,6 +389,7 @@ class Batch:
         compaction.reallocations = member.reallocations
         compaction.sublist_refreshes = member.refreshes
         compaction.sublist_fallbacks = member.fallbacks
+        compaction.skin_widenings = member.widenings
         wall_time = time.perf_counter() - member.started
         result = compaction.result(member.samples, reason, failure, wall_time)
         self.members[i] = None
@@ -371,9 +402,27 @@ class Batch:
         member = self.members[i]
         reason = system.stop_reason(member.scene, member.samples, bool(converged[i]))
         if reason is None:
+            if converged[i] and not member.held:
+                # Met, but it does not count yet: step on past it.
+                member.held = True
+                row = _row(self.params, i)
+                self.params = _set_row(self.params, i,
+                                       row._replace(stop_ratio=jnp.zeros_like(row.stop_ratio)))
             return False
         self._finish(i, reason)
         return True
+
+    def _energy_met(self) -> np.ndarray:
+        """The energy test of every slot at its own scene's stop_ratio (held members'
+        compiled stop_ratio is 0)."""
+        params = self.params
+        if any(m is not None and m.held for m in self.members):
+            ratios = np.asarray(params.stop_ratio).copy()
+            for i, m in enumerate(self.members):
+                if m is not None and m.held:
+                    ratios[i] = m.scene.stop_ratio
+            params = params._replace(stop_ratio=jnp.asarray(ratios, params.stop_ratio.dtype))
+        return np.asarray(self._converged(self.states, params))
 
     def _start_afresh(self) -> None:
         """Forget the lists and skin of runs that have all left: the next member starts on
@@ -402,7 +451,7 @@ class Batch:
                     changed = True
             if changed:
                 self._place()
-            converged = np.asarray(self._converged(self.states, self.params))
+            converged = self._energy_met()
             for i in range(self.width):
                 if self.members[i] is not None and self._check(i, converged):
                     changed = True
@@ -445,6 +494,9 @@ class Batch:
                 walls = snaps[i]["walls"]
                 if not np.all(walls[3:] > walls[:3]):
                     self._finish(i, "failed", f"walls crossed at step {int(after[i])}")
+                elif snaps[i]["Z"] > system.MAX_COORDINATION:
+                    self._finish(i, "failed", system.beyond_the_model(snaps[i]["Z"],
+                                                                      int(after[i])))
             if self.on_chunk is not None:
                 self.on_chunk(self)
 

@@ -126,6 +126,11 @@ def cmd_run(args) -> int:
 
     scene = load_scene(args.scene, parse_overrides(args.set))
     out = _out_file(args.out)
+    if out.exists() and not args.overwrite:
+        raise InputError("--out", f"{out} exists; give --overwrite to replace it, or "
+                                  "another file name")
+    if scene.refusal():
+        raise SceneError("sigma_c_mpa", f"refused: {scene.refusal()}")
     for warning in scene.warnings():
         print(f"warning: {warning}", file=sys.stderr)
     print(f"jaxcompact run {run_id(scene)}: N = {scene.n_particles}, sigma_c = "
@@ -150,10 +155,15 @@ def cmd_run(args) -> int:
     print(f"status      {s['status']}{'  (' + s['failure'] + ')' if s['failure'] else ''}")
     print(f"converged   {s['converged']} ({s['stop_reason']})  after {s['steps']} steps "
           f"({s['sim_time']:.4g} s simulated)")
-    print(f"void ratio  {s['void_ratio']:.5f}   packing fraction {s['packing_fraction']:.5f}")
-    print(f"Z = {s['Z']:.4f}   Z+ = {s['Z_plus']:.4f}   Z- = {s['Z_minus']:.4f}   "
-          f"wall contacts {s['n_wall_contacts']}")
-    print(f"beta+ = {s['beta_plus']:.4g}   beta- = {s['beta_minus']:.4g}")
+    if s["status"] == "failed":
+        print("results     none: a failed run's values are stored as NaN (its series show "
+              "what happened up to the failure)")
+    else:
+        print(f"void ratio  {s['void_ratio']:.5f}   packing fraction "
+              f"{s['packing_fraction']:.5f}")
+        print(f"Z = {s['Z']:.4f}   Z+ = {s['Z_plus']:.4f}   Z- = {s['Z_minus']:.4f}   "
+              f"wall contacts {s['n_wall_contacts']}")
+        print(f"beta+ = {s['beta_plus']:.4g}   beta- = {s['beta_minus']:.4g}")
     print(f"written     {out}")
     print(f"wall clock  {time.perf_counter() - _STARTED:.1f} s since the command started "
           "(imports, set-up, steps, measures, writing)")
@@ -188,7 +198,7 @@ def cmd_sweep(args) -> int:
                                task_size=args.task_size,
                                with_configuration=args.configurations,
                                retry_failed=args.retry_failed, time_limit_h=args.time_limit,
-                               order=args.order)
+                               order=args.order, append=args.append)
     except StoreLocked as err:
         print(f"jaxcompact: error: {err}", file=sys.stderr)
         return 2
@@ -381,13 +391,15 @@ SHOW_COLUMNS = [("sigma_c", "sigma_c_mpa", 8, "{:.4g}"), ("p", "pressure_mpa", 6
 WIDE_COLUMNS = ["sigma_c_mpa", "pressure_mpa", "sigma_e_mpa", "n_particles", "seed", "status",
                 "converged", "stop_reason", "steps", "void_ratio", "Z", "Z_plus", "Z_minus",
                 "beta_plus", "beta_minus"]
-SHOW_OPTIONAL = ("Z-", "Z+", "conv", "steps")
+SHOW_OPTIONAL = ("Z-", "Z+", "steps")
 #: Short headers for scene keys that vary across a file (the families' keys).
 SHOW_SHORT = {"wall_mass_ratio": "m_w/m", "initial_void_ratio": "e_i", "restitution": "eps_n",
               "kinetic_pressure_mpa": "p_k", "initial_speed_m_s": "v_k",
               "wall_mass_rule": "m_w_rule", "wall_adhesion": "w_adh", "wall_friction": "mu_w",
               "pair_damping_mass": "damp_m", "damping_velocity": "damp_v",
-              "normal_clamp": "clamp", "n_particles": "N"}
+              "normal_clamp": "clamp", "n_particles": "N", "dt_factor": "dt_f",
+              "stationary_window": "window", "max_steps": "cap", "series_every": "every",
+              "contact_timing": "timing", "stop_rule": "stop"}
 
 
 def _cell(value, width: int, fmt: str = "{:.5g}") -> str:
@@ -401,19 +413,21 @@ def _cell(value, width: int, fmt: str = "{:.5g}") -> str:
 
 
 def cmd_merge(args) -> int:
-    from .store import StoreLocked, merge_campaigns
+    from .store import StoreLocked, describe_copies, merge_campaigns
 
     try:
-        added = merge_campaigns(args.out, args.files)
+        added, left_out = merge_campaigns(args.out, args.files)
     except StoreLocked as err:
         print(f"jaxcompact: error: {err}", file=sys.stderr)
         return 2
     print(f"merged {added} run(s) into {args.out}")
+    for line in describe_copies(left_out):
+        print(line if line.startswith(" ") else f"notice: {line}", file=sys.stderr)
     return 0
 
 
 def cmd_show(args) -> int:
-    from .store import read_runs
+    from .store import LATER_KEYS, PROVENANCE_KEYS, read_runs
 
     runs = read_runs(args.file)
     sizes = sorted({run["attrs"].get("n_particles") for run in runs.values()}, key=str)
@@ -425,6 +439,10 @@ def cmd_show(args) -> int:
     # A family's runs differ from the main grid's in a key no column shows (alpha_n,
     # wall_mass_ratio, initial_void_ratio, seed, ...): each key that varies gets one.
     shown = {c[1] for c in columns}
+    # A key added after a file was written reads as the value every earlier run had.
+    for run in runs.values():
+        for key, value in LATER_KEYS.items():
+            run["attrs"].setdefault(key, value)
     varying = [k for k in KEYS if k not in shown and len(
         {repr(run["attrs"].get(k)) for run in runs.values()}) > 1]
     columns[3:3] = [(SHOW_SHORT.get(k, k), k, 1, "{:.4g}") for k in varying]
@@ -444,7 +462,9 @@ def cmd_show(args) -> int:
                                           for _, attrs in rows]), f)
                    for h, a, _, f in columns]
         rid_width = max([6] + [len(rid) for rid, _ in rows])
-        for name in SHOW_OPTIONAL:
+        # Then the varying keys, the last first: status, conv, e and Z always stay.
+        optional = list(SHOW_OPTIONAL) + [SHOW_SHORT.get(k, k) for k in reversed(varying)]
+        for name in optional:
             if rid_width + sum(w + 1 for _, _, w, _ in columns) <= _columns():
                 break
             dropped += [h for h, _, _, _ in columns if h == name]
@@ -465,6 +485,10 @@ def cmd_show(args) -> int:
         if dropped:
             notes.append(f"Not shown, to fit {_columns()} columns: {', '.join(dropped)}.")
         notes.append("--wide adds seed, stop_reason and the tail exponents beta+ and beta-.")
+        unrecorded = sum(not any(k in attrs for k in PROVENANCE_KEYS) for _, attrs in rows)
+        if unrecorded:
+            notes.append(f"{unrecorded} of {len(rows)} runs were written before runs recorded "
+                         "the code that made them (no git_commit or versions).")
         print(textwrap.fill(" ".join(notes), width=_columns()))
     return 0
 
@@ -472,7 +496,7 @@ def cmd_show(args) -> int:
 def _read_campaigns(args) -> dict:
     """The options checked and the runs read, before JAX loads: a bad option or a missing
     or broken file is refused in a fraction of a second."""
-    from .store import first_copies, read_runs
+    from .store import describe_copies, first_copies, read_runs
 
     if args.bootstrap < 20:
         raise InputError("--bootstrap", f"must be >= 20, got {args.bootstrap}")
@@ -482,10 +506,9 @@ def _read_campaigns(args) -> dict:
         raise InputError("--level", f"must be in (0, 1), got {args.level}")
     if args.gamma is not None and not math.isfinite(args.gamma):
         raise InputError("--gamma", f"must be a finite number, got {args.gamma}")
-    runs, shared = first_copies(read_runs(path) for path in args.file)
-    if shared:
-        print(f"notice: {shared} run(s) are held by more than one file; the first file's copy "
-              "is used", file=sys.stderr)
+    runs, left_out = first_copies(read_runs(path) for path in args.file)
+    for line in describe_copies(left_out):
+        print(line if line.startswith(" ") else f"notice: {line}", file=sys.stderr)
     if not runs:
         raise ValueError(f"{', '.join(args.file)} hold(s) no runs")
     return runs
@@ -557,6 +580,10 @@ def cmd_fit(args) -> int:
               f"1/2 is eta*): {_ci(gamma)}")
     for key, name in (("Z_plus", "Z+"), ("Z_minus", "Z-")):
         if (entry := out[f"collapse_exponent_{key}"]) is not None:
+            if not entry["determined"]:
+                print(f"collapse exponent of {name:<3s} not determined by the data: "
+                      f"{entry['not_determined']} (fitted {_ci(entry)})")
+                continue
             extra = f", {len(entry['outliers'])} outlier(s) left out" if entry["outliers"] else ""
             print(f"collapse exponent of {name:<3s} {_ci(entry)}  ({entry['n_points']} runs"
                   f"{extra})")
@@ -658,11 +685,17 @@ def build_parser() -> argparse.ArgumentParser:
         "run", help="run one compaction and write RUN.h5",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description=_para("Run one compaction described by a scene file (live progress on "
-                          "stderr, a summary on stdout). Exit code 0: done; 1: the run failed "
-                          "(written with status 'failed'); 2: bad input (nothing written)."),
+                          "stderr, a summary on stdout). Exit code 0: the run ended, converged "
+                          "or at max_steps (then written with converged = false); 1: the run "
+                          "failed (written with status 'failed', its result values NaN); 2: "
+                          "bad input (nothing written)."),
         epilog="Scene keys:\n" + scene_help)
     run.add_argument("scene", help="scene TOML file")
-    run.add_argument("--out", required=True, help="HDF5 file to write (replaced atomically)")
+    run.add_argument("--out", required=True,
+                     help="HDF5 file to write; an existing file is refused unless "
+                          "--overwrite is given")
+    run.add_argument("--overwrite", action="store_true",
+                     help="replace --out if it exists (atomically, when the run has ended)")
     run.add_argument("--profile", action="store_true",
                      help="print where the wall-clock time went: imports, set-up, the step "
                           "loop (its first chunk, with compilation, apart), final measures, "
@@ -710,6 +743,10 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--order", choices=("spread", "file"), default="spread",
                        help="spread (default): points in bit-reversed order, so a campaign "
                             "stopped early samples the whole grid evenly; file: as listed")
+    sweep.add_argument("--append", action="store_true",
+                       help="add the runs to an --out that holds another campaign (refused "
+                            "without it); the file keeps its first campaign's name and sweep "
+                            "text and lists the added ones")
     sweep.add_argument("--configurations", action="store_true",
                        help="also store final positions, velocities, spins and contacts")
     sweep.add_argument("--retry-failed", action="store_true",
@@ -779,8 +816,9 @@ def build_parser() -> argparse.ArgumentParser:
              cmd_fit),
             ("figures", "draw the reference study's figures from a campaign file",
              cmd_figures)):
-        cmd = sub.add_parser(name, help=text, description=text + " (SPEC 6: one joint "
-                             "model of e in all usable runs, bootstrap CIs over runs; flagged "
+        cmd = sub.add_parser(name, help=text, description=text + " (the reference "
+                             "study's scaling analysis, docs/analysis.md: one joint model "
+                             "of e in all usable runs, bootstrap CIs over runs; flagged "
                              "runs are shown, never used in fits: failed, not converged, "
                              "sigma_c/sigma_e > 0.05, outliers of the joint fit). Exit code 2: "
                              "bad input.")
@@ -803,7 +841,7 @@ def build_parser() -> argparse.ArgumentParser:
                               "bulk_Z, ...)")
         cmd.add_argument("--gamma", type=float, default=None, metavar="G",
                          help="fix the collapse exponent of e in eta (p/sigma_e)^G (0.5: "
-                              "SPEC's eta* form; default: fitted)")
+                              "the reference's eta* form; default: fitted)")
         cmd.set_defaults(func=func)
         if name == "fit":
             cmd.add_argument("--json", default=None, metavar="FIT.json",

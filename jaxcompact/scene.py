@@ -23,6 +23,13 @@ REFERENCE_KINETIC_PRESSURE_MPA = 0.01 / 57.0
 DEFAULT_KINETIC_PRESSURE_MPA = 0.01
 #: sigma_c / sigma_e above which the equilibrium overlap f_c/k_n exceeds 5 % of d.
 RIGID_LIMIT = 0.05
+#: sigma_c / sigma_e from which a scene is refused before its first step: an equilibrium
+#: overlap f_c/k_n of half a diameter or more rests a bonded pair with each centre inside
+#: the other sphere, where a law of pair overlaps between rigid spheres means nothing.
+#: Measured at N = 500 (docs/physics.md, "Scenes the model refuses"): at 0.8 the packing
+#: collapses to e = 0.84 within 300 steps and a particle then outruns the widest skin;
+#: at 0.24 it collapses to e = 0.60, Z = 8.8, and the run goes on to its stop rules.
+MODEL_LIMIT = 0.5
 #: Largest alpha_n x dt_factor measured stable in a packing with the damping evaluated at
 #: the predicted (or implicit) velocity.  The explicit damping has a step bound of its own,
 #: set by the sum of a particle's contact dampers, not by one contact: at N = 500 the
@@ -347,6 +354,16 @@ class Scene:
     def overlap_ratio(self) -> float:
         """Equilibrium overlap f_c/k_n in diameters (= sigma_c / sigma_e)."""
         return self.sigma_c_mpa / self.sigma_e_mpa
+
+    def refusal(self) -> str:
+        """Why the model cannot run this scene at all ("" when it can)."""
+        if self.overlap_ratio < MODEL_LIMIT:
+            return ""
+        return (f"sigma_c/sigma_e = {self.overlap_ratio:.3g}: the equilibrium overlap f_c/k_n "
+                f"is {self.overlap_ratio:.3g} d, at least half a diameter, so a bonded pair "
+                "would rest with each centre inside the other sphere; the contact law of "
+                "rigid spheres with small overlaps holds only far below that (warned above "
+                f"sigma_c/sigma_e = {RIGID_LIMIT})")
 
     def warnings(self) -> list[str]:
         out = []

@@ -535,9 +535,12 @@ def windowed_slope(scene: Scene, wrt: str = "sigma_e", window: int = 200,
     forward_s = derivative_s = 0.0
     while True:
         # The batch's own stop rules, so that the run ends where a campaign's would.
-        reason = stop_reason(scene, samples, sim.converged())
+        met = sim.converged()
+        reason = stop_reason(scene, samples, met)
         if reason is not None:
             break
+        if met:
+            sim.hold_energy_test()  # met, but e still moves: the campaign steps on too
         if sim.skin not in compiled:
             compiled[sim.skin] = make(sim.skin)
         t0 = time.perf_counter()

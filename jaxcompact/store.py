@@ -20,10 +20,12 @@ A file is written whole into a temporary sibling and renamed over the target, so
 from __future__ import annotations
 
 import fcntl
+import functools
 import hashlib
 import json
 import os
 import shutil
+import subprocess
 import time
 from pathlib import Path
 from typing import Any
@@ -50,6 +52,61 @@ def run_id(scene) -> str:
     return "run-" + hashlib.sha1(canonical.encode()).hexdigest()[:12]
 
 
+#: The result values of a run: a failed run has none, so they are stored (and, for files
+#: written before this rule, read) as NaN, and nothing downstream can take a failed run's
+#: last state for a result.
+RESULT_KEYS = ("void_ratio", "packing_fraction", "Z", "Z_plus", "Z_minus", "beta_plus",
+               "beta_minus", "n_wall_contacts", "void_ratio_window_mean",
+               "void_ratio_window_spread", "bulk_void_ratio", "bulk_packing_fraction",
+               "bulk_Z", "bulk_Z_plus", "bulk_Z_minus", "bulk_beta_plus", "bulk_beta_minus")
+
+#: What made a run, written with every run: the package's version and git commit (empty
+#: outside a git checkout; "+dirty" when the package's files differ from that commit) and
+#: the versions of the libraries that compute it.
+PROVENANCE_KEYS = ("jaxcompact_version", "git_commit", "jax_version", "jaxlib_version",
+                   "jax_md_version")
+
+
+@functools.cache
+def provenance() -> dict[str, str]:
+    """The code that makes runs in this process (see :data:`PROVENANCE_KEYS`)."""
+    from importlib import metadata
+
+    from . import __version__
+
+    def version(name: str) -> str:
+        try:
+            return metadata.version(name)
+        except metadata.PackageNotFoundError:
+            return ""
+
+    return {"jaxcompact_version": __version__, "git_commit": _git_commit(),
+            "jax_version": version("jax"), "jaxlib_version": version("jaxlib"),
+            "jax_md_version": version("jax-md")}
+
+
+def _git_commit() -> str:
+    package = Path(__file__).resolve().parent
+    if not (package.parent / ".git").exists():
+        return ""  # an installed copy, not a checkout: its version says what it is
+    try:
+        head = subprocess.run(["git", "-C", str(package.parent), "rev-parse", "HEAD"],
+                              capture_output=True, text=True, timeout=10, check=True)
+        changed = subprocess.run(["git", "-C", str(package.parent), "status", "--porcelain",
+                                  "--untracked-files=no", "--", package.name],
+                                 capture_output=True, text=True, timeout=10, check=True)
+    except (OSError, subprocess.SubprocessError):
+        return ""
+    return head.stdout.strip() + ("+dirty" if changed.stdout.strip() else "")
+
+
+def failed_values(attrs: dict[str, Any]) -> dict[str, Any]:
+    """``attrs`` of a run with every result value NaN when the run failed."""
+    if attrs.get("status") != "failed":
+        return attrs
+    return {**attrs, **{k: float("nan") for k in RESULT_KEYS if k in attrs}}
+
+
 def _attr(value: Any):
     if isinstance(value, bool | np.bool_):
         return np.bool_(value)
@@ -70,6 +127,8 @@ def write_run(group, result, with_configuration: bool = True) -> None:
         group.attrs[key] = _attr(value)
     for key, value in result.scalars.items():
         group.attrs[key] = _attr(value)
+    for key, value in provenance().items():
+        group.attrs.setdefault(key, value)
     for name, data in (("series", result.series), ("profile", result.profile)):
         sub = group.create_group(name)
         for key, value in data.items():
@@ -105,6 +164,8 @@ def read_runs(path: str | Path) -> dict[str, dict[str, Any]]:
     """Every run's attributes and datasets as plain numpy/python values (a campaign's
     not yet merged parts included)."""
     path = Path(path)
+    if path.is_dir() or not path.name:
+        raise InputError(f"file {path}", "is a folder; give a run or campaign file (.h5)")
     files = [path]
     parts = path.with_name(path.name + ".parts")
     if parts.exists():
@@ -121,11 +182,10 @@ def read_runs(path: str | Path) -> dict[str, dict[str, Any]]:
         except OSError as err:
             raise InputError(f"file {name}", f"is not a readable HDF5 file ({err})") from None
         with fh:
-            version = int(fh.attrs.get("schema_version", -1))
-            if version != SCHEMA_VERSION:
-                raise ValueError(f"{name}: schema_version {version}, expected {SCHEMA_VERSION}")
+            _check_schema(fh, name)
             for rid, group in fh["runs"].items():
-                run: dict[str, Any] = {"attrs": {k: _plain(v) for k, v in group.attrs.items()}}
+                attrs = failed_values({k: _plain(v) for k, v in group.attrs.items()})
+                run: dict[str, Any] = {"attrs": attrs, "file": str(name)}
                 for sub in ("series", "profile", "final"):
                     if sub in group:
                         run[sub] = {k: np.asarray(v) for k, v in group[sub].items()}
@@ -133,17 +193,64 @@ def read_runs(path: str | Path) -> dict[str, dict[str, Any]]:
     return out
 
 
-def first_copies(files) -> tuple[dict[str, dict[str, Any]], int]:
+def _check_schema(fh, name) -> None:
+    """A file jaxcompact did not write, or wrote in another layout, is refused in words."""
+    if "schema_version" not in fh.attrs or "runs" not in fh:
+        raise InputError(f"file {name}", "is an HDF5 file but not a jaxcompact run or "
+                         "campaign file (no schema_version and runs group)")
+    version = int(fh.attrs["schema_version"])
+    if version != SCHEMA_VERSION:
+        raise InputError(f"file {name}", f"was written in layout version {version}; this "
+                         f"jaxcompact reads version {SCHEMA_VERSION}")
+
+
+def first_copies(files) -> tuple[dict[str, dict[str, Any]], list[dict[str, Any]]]:
     """The runs of several files read with :func:`read_runs`, each run id once: a run id
-    names one scene, so a run held by two files is the same run, and the first file's copy
-    is kept.  Also returns how many copies were left out."""
+    names one scene, and the first file's copy is kept (the files' order is the user's).
+    Also returns one record per copy left out: the run id, the file used and the file
+    left out, the result values in which the two copies differ, and each copy's commit,
+    so that a caller can say which copy it used and why."""
     runs: dict[str, dict[str, Any]] = {}
-    shared = 0
+    left_out: list[dict[str, Any]] = []
     for held in files:
         for rid, run in held.items():
-            shared += rid in runs
-            runs.setdefault(rid, run)
-    return runs, shared
+            if rid not in runs:
+                runs[rid] = run
+                continue
+            kept = runs[rid]
+            differ = {k: (kept["attrs"].get(k), run["attrs"].get(k)) for k in RESULT_KEYS
+                      if not _same(kept["attrs"].get(k), run["attrs"].get(k))}
+            left_out.append({"run_id": rid, "used": kept.get("file", ""),
+                             "left_out": run.get("file", ""), "differ": differ,
+                             "commits": (kept["attrs"].get("git_commit", "unrecorded"),
+                                         run["attrs"].get("git_commit", "unrecorded"))})
+    return runs, left_out
+
+
+def describe_copies(left_out: list[dict[str, Any]], most: int = 5) -> list[str]:
+    """Lines that say, for copies of one run id in several files, which copy was used and
+    why, and where the copies disagree (the same scene run by different code)."""
+    if not left_out:
+        return []
+    differing = [c for c in left_out if c["differ"]]
+    lines = [f"{len(left_out)} run(s) are held by more than one file; the copy in the file "
+             "given first is used (a run id names one scene)"
+             + (f"; {len(differing)} of them differ between the files:" if differing
+                else "; every pair of copies agrees in its results")]
+    for c in differing[:most]:
+        key, (a, b) = next(iter(c["differ"].items()))
+        lines.append(f"  {c['run_id']}: {key} {a:.6g} in {c['used']} (used; commit "
+                     f"{c['commits'][0] or 'unknown'}) against {b:.6g} in {c['left_out']} "
+                     f"(commit {c['commits'][1] or 'unknown'})")
+    if len(differing) > most:
+        lines.append(f"  ... and {len(differing) - most} more")
+    return lines
+
+
+def _same(a, b) -> bool:
+    if isinstance(a, float) and isinstance(b, float):
+        return a == b or (a != a and b != b)
+    return a == b
 
 
 def _plain(value):
@@ -272,12 +379,14 @@ class CampaignStore:
         self.close()
 
 
-def merge_campaigns(out: str | Path, sources) -> int:
+def merge_campaigns(out: str | Path, sources) -> tuple[int, list[dict[str, Any]]]:
     """Fold the runs of campaign files ``sources`` (pieces of one sweep file run apart, for
-    example one ``--only`` slice per core) into ``out``; returns how many runs were added.
+    example one ``--only`` slice per core) into ``out``; returns how many runs were added,
+    and the copies left out (as :func:`first_copies` records them).
 
-    A run already in ``out`` is kept as it is (a run id names one scene, so both copies are
-    the same scene).  Sources must come from a sweep file of the same name as ``out``'s.
+    A run already in ``out``, or in an earlier source, is kept as it is (a run id names one
+    scene, so both copies are the same scene, though perhaps run by other code).  Sources
+    must come from a sweep file of the same name as ``out``'s.
     ``out`` is written like a sweep writes it: under its lock, as a complete new copy."""
     out = Path(out)
     names = {}
@@ -305,20 +414,37 @@ def merge_campaigns(out: str | Path, sources) -> int:
                 attrs[key] = fh.attrs[key]
     store = CampaignStore(out, attrs)
     try:
-        have = set(store.statuses)
+        have = {rid: out for rid in store.statuses}
         added = 0
+        left_out: list[dict[str, Any]] = []
         for path in sources:
             with h5py.File(path, "r") as src:
                 for rid, group in src["runs"].items():
                     if rid in have:
+                        left_out.append(_copy_record(rid, have[rid], path, group))
                         continue
                     store.write_part(rid, lambda runs, g=group, r=rid: src.copy(g, runs,
                                                                                 name=r))
-                    have.add(rid)
+                    have[rid] = path
                     added += 1
     finally:
         store.close()
-    return added
+    return added, left_out
+
+
+def _copy_record(rid: str, kept_file, other_file, other_group) -> dict[str, Any]:
+    """A :func:`first_copies` record for a run id met twice while merging."""
+    kept_file = Path(kept_file)
+    parts = kept_file.with_name(kept_file.name + ".parts") / f"{rid}.h5"
+    with h5py.File(parts if parts.exists() else kept_file, "r") as fh:
+        kept = {k: _plain(v) for k, v in fh["runs"][rid].attrs.items()}
+    other = {k: _plain(v) for k, v in other_group.attrs.items()}
+    kept, other = failed_values(kept), failed_values(other)
+    return {"run_id": rid, "used": str(kept_file), "left_out": str(other_file),
+            "differ": {k: (kept.get(k), other.get(k)) for k in RESULT_KEYS
+                       if not _same(kept.get(k), other.get(k))},
+            "commits": (kept.get("git_commit", "unrecorded"),
+                        other.get("git_commit", "unrecorded"))}
 
 
 def run_statuses(path: str | Path) -> dict[str, str]:

@@ -30,6 +30,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import itertools
+import json
 import math
 import os
 import sys
@@ -45,6 +46,7 @@ from .batch import Batch, shape_key
 from .integrate import TRACES
 from .scene import KEYS, InputError, Scene, SceneError, read_toml, suggest, unknown_key
 from .store import CampaignStore, run_id
+from .system import refused_result
 from .workers import SINGLE_THREAD_XLA, WORKER_BATCH, run_processes
 
 EXECUTORS = ("processes", "local", "dask")
@@ -98,7 +100,9 @@ def load_sweep(path: str | Path, overrides: dict[str, Any] | None = None) -> Cam
         raise InputError(source, "[[point]] must be an array of tables")
     combos += [dict(p) for p in points]
     if not combos:
-        combos = [{}]
+        if not base:
+            raise InputError(source, "holds no [scene], [grid] or [[point]]: nothing to run")
+        combos = [{}]  # a [scene] alone is a campaign of one point
     overrides = dict(overrides or {})
     scenes: list[Scene] = []
     seen: set[str] = set()
@@ -254,13 +258,46 @@ def choose_executor(executor: str | None = None, batch: int | None = None,
     return executor, batch or DEFAULT_BATCH
 
 
+def campaign_attrs(campaign: Campaign, out: str | Path, append: bool) -> dict[str, Any]:
+    """The root attributes a sweep writes into ``out``.  A file of another campaign (another
+    sweep file's name) is refused unless ``append``: then it keeps its own name and sweep
+    text, and the added campaigns' names and texts are listed beside them."""
+    attrs = {"campaign": campaign.name, "campaign_toml": campaign.text}
+    out = Path(out)
+    if not out.exists():
+        return attrs
+    import h5py
+
+    from .store import _plain
+
+    try:
+        with h5py.File(out, "r") as fh:
+            held = {k: _plain(v) for k, v in fh.attrs.items()}
+    except OSError as err:
+        raise InputError("--out", f"{out} is not a readable HDF5 file ({err})") from None
+    first = str(held.get("campaign", ""))
+    if "schema_version" not in held:
+        raise InputError("--out", f"{out} is not a jaxcompact campaign file")
+    if not first or first == campaign.name:
+        return attrs
+    if not append:
+        raise InputError("--out", f"{out} holds the campaign {first!r}, not "
+                                  f"{campaign.name!r}; give another --out, or --append to "
+                                  "add these runs to it")
+    added = json.loads(held.get("added_campaigns", "[]"))
+    if campaign.name not in [a["campaign"] for a in added]:
+        added.append({"campaign": campaign.name, "campaign_toml": campaign.text})
+    return {"campaign": first, "campaign_toml": held.get("campaign_toml", ""),
+            "added_campaigns": json.dumps(added)}
+
+
 def run_campaign(campaign: Campaign, out: str | Path, batch: int | None = None,
                  executor: str | None = None, scheduler: str | None = None,
                  workers: int | None = None, task_size: int | None = None,
                  with_configuration: bool = False, retry_failed: bool = False,
                  time_limit_h: float | None = None, progress: SweepProgress | None = None,
                  log: Callable[[str], None] | None = None,
-                 order: str = "spread") -> dict[str, Any]:
+                 order: str = "spread", append: bool = False) -> dict[str, Any]:
     """Run every scene of ``campaign`` that ``out`` does not hold yet; returns a summary.
     ``executor``/``batch``/``workers``: see :func:`choose_executor` (left out: the fastest
     for this machine).  ``order``: "spread" (default; see :func:`spread_order`; worker
@@ -269,7 +306,7 @@ def run_campaign(campaign: Campaign, out: str | Path, batch: int | None = None,
     if order not in ("spread", "file"):
         raise InputError("--order", f'must be "spread" or "file", got {order!r}')
     executor, batch = choose_executor(executor, batch, workers)
-    attrs = {"campaign": campaign.name, "campaign_toml": campaign.text}
+    attrs = campaign_attrs(campaign, out, append)
     store = CampaignStore(out, attrs, with_configuration=with_configuration)
     try:
         skip = {rid for rid, status in store.statuses.items()
@@ -281,6 +318,8 @@ def run_campaign(campaign: Campaign, out: str | Path, batch: int | None = None,
         already = len(campaign.scenes) - len(todo)
         if already:
             log(f"resuming {out}: {already} of {len(campaign.scenes)} runs already stored")
+        refused = [s for s in todo if s.refusal()]
+        todo = [s for s in todo if not s.refusal()]
         groups = group_by_shape(todo)
         progress = progress or SweepProgress(len(campaign.scenes), already)
         deadline = None if time_limit_h is None else time.monotonic() + 3600.0 * time_limit_h
@@ -290,6 +329,12 @@ def run_campaign(campaign: Campaign, out: str | Path, batch: int | None = None,
         def keep(result):
             stored.append(store.add(result))
             progress.result(result)
+
+        if refused:
+            log(f"{len(refused)} run(s) refused before their first step and stored as failed: "
+                f"{refused[0].refusal()}")
+            for scene in refused:
+                keep(refused_result(scene))
 
         if executor == "processes":
             if order == "spread":

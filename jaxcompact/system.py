@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import measure, packing
+from . import measure, packing, store
 from .contact import Physics
 from .forces import contact_normal_forces
 from .integrate import converged, make_advance, make_helpers
@@ -39,6 +39,21 @@ WALL_LIST_LIMIT = 0.4
 MAX_SKIN = 1.6
 
 
+#: Coordination above which a run has left the model of rigid spheres with small overlaps:
+#: 12 is the kissing number, the most equal spheres that can touch one without overlapping.
+#: Measured at N = 500 (docs/physics.md, "Scenes the model refuses"): sigma_c/sigma_e = 0.24
+#: at p = 0.01 MPa collapses to Z = 14 within 3000 steps while the released bond energy
+#: blows the box out to e = 9, and then crawls on a 1.6 d skin; rigid runs stay below 7.
+MAX_COORDINATION = 12.0
+
+
+def beyond_the_model(z: float, step: int) -> str:
+    return (f"at step {step} Z = {z:.3g} exceeds {MAX_COORDINATION:g}, the kissing number of "
+            "equal spheres: "
+            "the particles overlap so deeply that the run has left the model of rigid "
+            "spheres with small overlaps (its sigma_c/sigma_e sets the equilibrium overlap)")
+
+
 class TooFast(RuntimeError):
     """A particle outran the neighbour-list skin within one step."""
 
@@ -52,6 +67,18 @@ class Result:
     series: dict[str, np.ndarray]
     profile: dict[str, np.ndarray]
     final: dict[str, np.ndarray]
+
+
+def refused_result(scene: Scene) -> Result:
+    """The record of a scene the model refuses (:meth:`Scene.refusal`): failed before its
+    first step, with the reason and no result values."""
+    nan = float("nan")
+    scalars = {key: nan for key in store.RESULT_KEYS}
+    scalars.update({"steps": 0, "sim_time": 0.0, "converged": False, "stop_reason": "refused",
+                    "status": "failed", "failure": f"refused before the first step: "
+                                                   f"{scene.refusal()}", "wall_time_s": 0.0})
+    return Result(scene, scalars, {"step": np.zeros(0, np.int64), "time": np.zeros(0)},
+                  {"r_over_L": np.zeros(0), "void_ratio": np.zeros(0)}, {})
 
 
 def _jax():
@@ -305,6 +332,8 @@ class System:
         scene's packing or initial_state; ``capacity_multiplier`` sizes the neighbour list.
         A batch passes its shared ``neighbor_fns`` and capacity, so that every member's
         list has the same structure and width."""
+        if scene.refusal():
+            raise SceneError("sigma_c_mpa", scene.refusal())
         jax = _jax()
         self.jax, self.jnp = jax, jnp
         self.scene = scene
@@ -467,8 +496,17 @@ class System:
         return int(np.sum(np.asarray(gaps) < 0))
 
     def converged(self) -> bool:
-        """The energy stop test, evaluated exactly as inside the compiled loop."""
-        return bool(converged(self.state, self.params))
+        """The energy stop test at the scene's stop_ratio, evaluated exactly as inside the
+        compiled loop (also once :meth:`hold_energy_test` has switched it off there)."""
+        return bool(converged(self.state, getattr(self, "stop_params", None) or self.params))
+
+    def hold_energy_test(self) -> None:
+        """Step on past a met energy test that does not count yet (``energy_counts``): the
+        compiled loop no longer stops there, :meth:`converged` still tests it."""
+        if getattr(self, "stop_params", None) is None:
+            self.stop_params = self.params
+            self.params = self.params._replace(
+                stop_ratio=self.jnp.zeros_like(self.params.stop_ratio))
 
     def blown_up(self) -> bool:
         s = self.state
@@ -507,7 +545,7 @@ class System:
             "n_wall_contacts": self.wall_contact_count(),
             "steps": int(state.step),
             "sim_time": int(state.step) * float(self.params.dt) * scene.time_unit_s,
-            "converged": reason in ("energy", "stationary"),
+            "converged": is_converged(scene, samples, reason),
             "stop_reason": reason,
             "status": "failed" if failure else "done",
             "failure": failure,
@@ -521,6 +559,8 @@ class System:
             "contact_sublist_refreshes": self.sublist_refreshes,
             "contact_sublist_fallbacks": self.sublist_fallbacks,
             "final_skin": self.skin,
+            # the skin returns to the scene's once a violent phase has passed: say it happened
+            "skin_widenings": getattr(self, "skin_widenings", 0),
         }
         scalars.update(measure.bulk_measures(
             np.asarray(state.positions, np.float64), walls[:3], walls[3:], contacts["i"],
@@ -544,6 +584,10 @@ class System:
                                                scene.stationary_window)
         scalars["void_ratio_window_mean"] = mean
         scalars["void_ratio_window_spread"] = spread
+        if failure:
+            # A failed run has no result: its last state is not one (the series keep what
+            # happened up to the failure).
+            scalars.update(store.failed_values(scalars))
         contact_table = np.column_stack([
             contacts["i"].astype(np.float64), contacts["j"].astype(np.float64),
             contacts["f_n"] * force_unit, contacts["f_t"] * force_unit,
@@ -589,8 +633,10 @@ class System:
 
 def stop_reason(scene: Scene, samples: list[dict[str, Any]], converged: bool) -> str | None:
     """The single run's stop rules, checked between chunks in this order: "energy" (the
-    compiled test met), "stationary" (with that rule), "max_steps"; None: go on."""
-    if converged:
+    compiled test met; under the "stationary" rule only once e has also been stationary
+    over the window, see :func:`energy_counts`), "stationary" (with that rule),
+    "max_steps"; None: go on."""
+    if converged and (scene.stop_rule == "energy" or energy_counts(scene, samples)):
         return "energy"
     if scene.stop_rule == "stationary" and scene.stop_ratio > 0 and stationary(
             samples, scene.stationary_window, scene.stationary_tol):
@@ -600,9 +646,27 @@ def stop_reason(scene: Scene, samples: list[dict[str, Any]], converged: bool) ->
     return None
 
 
-def stationary(samples: list[dict[str, Any]], window: int, tol: float) -> bool:
-    """True when, over the trailing ``window`` steps, the void ratio and Z each varied by
-    at most ``tol`` relative to their mean (needs samples spanning the whole window)."""
+def energy_counts(scene: Scene, samples: list[dict[str, Any]]) -> bool:
+    """Does a met energy test mean a settled run?  Only if the void ratio has also been
+    stationary over the trailing window: in the N = 500 main grid five runs at
+    sigma_c = 400, sigma_e = 2236 met KE/E_el < 2e-7 while e still swung by 0.01-0.53
+    (one after 9030 steps, less than one window)."""
+    return stationary(samples, scene.stationary_window, scene.stationary_tol, ("void_ratio",))
+
+
+def is_converged(scene: Scene, samples: list[dict[str, Any]], reason: str) -> bool:
+    """The result's ``converged``: stopped by the stationarity rule, or by an energy test
+    that :func:`energy_counts` (under the "energy" rule too, which stops there anyway)."""
+    if reason == "stationary":
+        return True
+    return reason == "energy" and energy_counts(scene, samples)
+
+
+def stationary(samples: list[dict[str, Any]], window: int, tol: float,
+               keys: tuple[str, ...] = ("void_ratio", "Z")) -> bool:
+    """True when, over the trailing ``window`` steps, each of ``keys`` (the void ratio and
+    Z) varied by at most ``tol`` relative to its mean (needs samples spanning the whole
+    window)."""
     last = samples[-1]["step"]
     if last - samples[0]["step"] < window:
         return False
@@ -610,7 +674,7 @@ def stationary(samples: list[dict[str, Any]], window: int, tol: float) -> bool:
     while start > 0 and samples[start - 1]["step"] >= last - window:
         start -= 1
     trailing = samples[start:]
-    for key in ("void_ratio", "Z"):
+    for key in keys:
         values = np.array([s[key] for s in trailing])
         mean = np.mean(values)
         if mean <= 0 or (values.max() - values.min()) > tol * mean:

@@ -93,6 +93,24 @@ def test_energy_test_stops_the_run_at_the_first_step_it_holds(converged_run):
     scene = converged_run.scene.replace(stop_ratio=1e-2)
     stop = Compaction(scene).run().scalars
     assert stop["stop_reason"] == "energy" and stop["steps"] < scene.max_steps
+    # Met this early, the test stopped a run whose e has not been still for a window: it
+    # stopped (the "energy" rule's promise), but it does not count as converged.
+    assert stop["steps"] < scene.stationary_window and not stop["converged"]
     before = scene.replace(max_steps=stop["steps"] - 1)
     capped = Compaction(before).run().scalars
     assert capped["stop_reason"] == "max_steps" and capped["steps"] == before.max_steps
+
+
+def test_a_met_energy_test_counts_only_once_e_is_stationary(converged_run):
+    # Under the campaigns' rule a loose energy test, met while e still moves, is stepped
+    # past: the run ends only when e has been still over a whole window.
+    loose = converged_run.scene.replace(stop_ratio=1e-2, series_every=500)
+    early = Compaction(loose).run().scalars
+    scene = loose.replace(stop_rule="stationary", stationary_window=5000)
+    result = Compaction(scene).run()
+    s = result.scalars
+    assert s["converged"] and s["stop_reason"] in ("energy", "stationary")
+    assert s["steps"] > early["steps"] and s["steps"] >= scene.stationary_window
+    steps, e = result.series["step"], result.series["void_ratio"]
+    tail = steps >= steps[-1] - scene.stationary_window
+    assert np.ptp(e[tail]) <= scene.stationary_tol * np.mean(e[tail])
