@@ -1,8 +1,10 @@
 """Figures of a campaign (the reference study's set) from the stored runs and the scaling
 analysis.  Each legend names the parameter that colour, marker or line style encodes.
 Flagged runs (non-empty ``table["flags"]``) are drawn open (markers) or faded with an open
-end marker (curves), labelled "flagged"; runs without a drawable value (NaN, or <= 0 on a
-log axis) are counted over the panel.  A figure whose data are missing is skipped."""
+end marker (curves), labelled "flagged"; unconverged runs that the analysis kept
+(``--include-unconverged``) carry a cross (markers) or are dashed (curves), labelled "not
+converged"; runs without a drawable value (NaN, or <= 0 on a log axis) are counted over the
+panel.  A figure whose data are missing is skipped."""
 
 from __future__ import annotations
 
@@ -50,6 +52,11 @@ MARKERS, STYLES, GREY = "osD^vP*Xph", ["-", "--", ":", "-."], "0.45"
 FLAG_MARKER = ("flagged (open)", {"ls": "", "marker": "o", "mfc": "none", "mec": "k"})
 FLAG_CURVE = ("flagged (faded, open end)",
               {"color": GREY, "alpha": 0.5, "marker": "o", "mfc": "none"})
+#: Unconverged runs kept in the analysis (--include-unconverged): still compacting at the cap.
+UNCONVERGED_MARKER = ("not converged (cross), kept by --include-unconverged",
+                      {"ls": "", "marker": "x", "color": "k"})
+UNCONVERGED_CURVE = ("not converged (dashed), kept by --include-unconverged",
+                     {"color": GREY, "ls": "--"})
 
 
 class _Skip(Exception):
@@ -146,9 +153,15 @@ def _pad_edges(fig, inner=0.04):
 
 
 def _handles(entries, flagged=None):
-    """Legend handles: entries (label, Line2D keywords), then `flagged`."""
-    return [Line2D([], [], label=label, **kw)
-            for label, kw in entries + ([flagged] if flagged else [])]
+    """Legend handles: entries (label, Line2D keywords), then the `flagged` entries."""
+    return [Line2D([], [], label=label, **kw) for label, kw in entries + list(flagged or [])]
+
+
+def _cross_unconverged(ax, ctx, rows, xv, yv) -> None:
+    """A cross over each kept unconverged run among rows (finite values only)."""
+    r = rows & ctx.unconverged & np.isfinite(xv) & np.isfinite(yv)
+    if np.any(r):
+        ax.scatter(xv[r], yv[r], s=14, marker="x", color="k", linewidths=0.8, zorder=4)
 
 
 def _legend(fig, entries, title, flagged=None):
@@ -171,6 +184,8 @@ class _Ctx:
             t.setdefault(key, np.full(n, math.nan))
         t.setdefault("flags", np.full(n, "", dtype=object))
         t["used"] = np.asarray(t.get("used", t["flags"] == ""), bool)
+        converged = np.asarray(t.get("converged", np.ones(n, bool)), bool)
+        self.unconverged = t["used"] & ~converged
         with np.errstate(divide="ignore", invalid="ignore"):
             t["Zm_over_Z"] = t["Z_minus"] / t["Z"]
             for key, power in (("a_eta_star", 1), ("a14_eta_star", 0.25), ("am14_eta_star", -0.25)):
@@ -187,14 +202,20 @@ class _Ctx:
             return all(k in data and np.size(data[k]) > 0 for k in keys)
         return np.asarray([ok(i) for i in range(self.n)], bool)
 
-    def flag(self, rows, kind):  # the legend's "flagged" entry, where rows hold any
-        return kind if np.any(rows & ~self.t["used"]) else None
+    def flag(self, rows, kind):
+        """The legend's "flagged" entry and its "not converged" one, where rows hold any."""
+        out = [kind] if np.any(rows & ~self.t["used"]) else []
+        if np.any(rows & self.unconverged):
+            out.append(UNCONVERGED_MARKER if kind is FLAG_MARKER else UNCONVERGED_CURVE)
+        return out
 
     def figure(self, rows=1, cols=1, w=4.6, h=3.6, extra=1.6):
         fig = Figure(figsize=(w * cols + extra, h * rows), layout="constrained")
         return fig, fig.subplots(rows, cols, squeeze=False).ravel()
 
     def curve(self, ax, i, x, y, **kw):
+        if self.unconverged[i]:
+            kw = {"ls": "--", **kw}
         line, = ax.plot(x, y, lw=1.3, alpha=1.0 if self.t["used"][i] else 0.5, **kw)
         if not self.t["used"][i] and len(x):
             ax.plot(x[-1:], y[-1:], "o", mfc="none", mec=line.get_color(), ms=6)
@@ -227,6 +248,7 @@ def _scatter(ax, ctx, sel, x, y, colour, marker, colours, markers) -> int:
         if np.any(r):
             ax.scatter(xv[r], yv[r], s=30, marker=mk, zorder=3, linewidths=1.1, edgecolors=[col],
                        facecolors=[col if u else "none" for u in t["used"][r]])
+    _cross_unconverged(ax, ctx, ok, xv, yv)
     if missing := int(np.sum(sel) - np.sum(ok)):
         ax.set_title(f"{missing} run(s) without a drawable value not shown", fontsize=7,
                      color=GREY, loc="right")
@@ -437,6 +459,7 @@ def fig_e_max_vs_p(ctx):
                     facecolors=[col if u else "none" for u in t["used"][r]])
         if law is not None:
             ax2.axhline(float(law.e_max(pv)), color=col, lw=1, ls="-")
+    _cross_unconverged(ax2, ctx, cand, t["p_crit"].astype(float), t["void_ratio"].astype(float))
     _style_axes(ax2, LABELS["p_crit"], "void ratio $e$ (runs with $\\eta \\geq 1$)", logx=True)
     # Handles of their own: a scatter's label would copy the style of its first run.
     face = {} if np.any(cand & t["used"]) else {"mfc": "none"}

@@ -472,12 +472,32 @@ class ZFit:
     rms: float
     n_points: int
     outliers: list[str]
+    #: (smallest, largest) x = eta (p/sigma_e)^gamma of the runs, at the fitted gamma
+    x_range: tuple[float, float] = (math.nan, math.nan)
+
+    def not_determined(self) -> str:
+        """Why the runs do not pin gamma ("" when they do).  The step's centre x_0 outside
+        the runs' x is no step seen in the data: gamma then only trades off with x_0 (a
+        smoke campaign fitted gamma = -6.1 with x_0 = 2.8e12).  An interval that does not
+        hold its estimate is a ridge of equal fits, not a measurement."""
+        x_0, (lo, hi) = self.values["x_0"], self.x_range
+        if not (np.isfinite(x_0) and lo <= x_0 <= hi):
+            return (f"the step's centre x_0 = {x_0:.3g} lies outside the runs' x range "
+                    f"[{lo:.3g}, {hi:.3g}]: the data show no step to collapse")
+        g_lo, g_hi = self.ci["gamma"]
+        if np.isfinite(g_lo) and np.isfinite(g_hi) and not g_lo <= self.values["gamma"] <= g_hi:
+            return "its bootstrap interval excludes the estimate: the runs do not pin it"
+        return ""
 
     def to_json(self) -> dict[str, Any]:
+        why = self.not_determined()
         out = {"value": self.values["gamma"], "ci_low": self.ci["gamma"][0],
                "ci_high": self.ci["gamma"][1], "n_points": self.n_points, "rms": self.rms,
-               "outliers": self.outliers}
+               "outliers": self.outliers, "determined": not why}
+        if why:
+            out["not_determined"] = why
         out["model"] = {k: self.values[k] for k in ("Z_low", "Z_high", "k", "x_0")}
+        out["x_range"] = list(self.x_range)
         return out
 
 
@@ -540,10 +560,12 @@ def fit_z_collapse(sigma_c, pressure, sigma_e, z_values, weights=None, bootstrap
                      seed, iterations, outlier_k)
     samples = [_uncentre_z(p, data.centre) for p in core.boot]
     ids = np.arange(n) if run_ids is None else np.asarray(run_ids)
-    return ZFit(_uncentre_z(core.params, data.centre),
-                _percentiles(samples, ("gamma", "Z_low", "Z_high", "k", "x_0"), level),
+    values = _uncentre_z(core.params, data.centre)
+    x = collapse_variable(sigma_c, pressure, sigma_e, values["gamma"])
+    return ZFit(values, _percentiles(samples, ("gamma", "Z_low", "Z_high", "k", "x_0"), level),
                 math.sqrt(core.loss), int(np.sum(core.weights > 0)),
-                [str(r) for r in ids[core.outliers]])
+                [str(r) for r in ids[core.outliers]],
+                (float(np.min(x)), float(np.max(x))))
 
 
 # --- campaign analysis -----------------------------------------------------------------
@@ -782,6 +804,14 @@ def analyse(runs: dict, p_ref_mpa: float = 0.01, include_unconverged: bool = Fal
         undetermined = unphysical_plateaus(law, t["pressure"][rows],
                                            t["initial_void_ratio"][rows],
                                            ci if np.all(np.isfinite(ci)) else None)
+        kept = rows & ~np.isin(np.arange(n), idx[out])
+        pinned = int(np.sum(kept & (master.e_r(t["sigma_c"], t["pressure"], t["sigma_e"])
+                                    < PLATEAU_E_R)))
+        if "e_min" not in undetermined and pinned == 0:
+            # A value inside its range that no run comes near is the model's extrapolation.
+            undetermined["e_min"] = (f"no run lies near the dense plateau (fitted e_r < "
+                                     f"{PLATEAU_E_R:g}): the value is the model's "
+                                     "extrapolation")
         for name, why in undetermined.items():
             notes.append(f"{name}: not determined by the data ({why}); e_r, phi_r and s, "
                          "which are relative to it, are left undefined")

@@ -88,3 +88,29 @@ def test_legend_markers_are_open_when_every_point_is_flagged():
     assert len(handles) == 3  # two sigma_c and "flagged (open)"
     assert all(h.get_markerfacecolor() == "none" for h in handles)
     assert figure.axes[0].get_ylabel() == "void ratio $e$"
+
+
+def test_kept_unconverged_runs_have_their_own_style_named_in_the_legend():
+    # As with --include-unconverged: the analysis uses them, but they are still moving.
+    n = 4
+    table = {"run_id": np.array([f"r{i}" for i in range(n)]), "family": np.array(["main"] * n),
+             "flags": np.array([""] * n, dtype=object), "used": np.ones(n, bool),
+             "converged": np.array([True, False, True, True]),
+             "pressure": np.array([0.01, 0.1, 0.01, 0.1]),
+             "sigma_c": np.array([1.0, 1.0, 2.0, 2.0]), "sigma_e": np.full(n, 1e4),
+             "void_ratio": np.array([1.0, 0.9, 1.1, 1.0]), "alpha_n": np.full(n, 0.25),
+             "eta_star": np.ones(n), "Z": np.full(n, 4.0), "Z_minus": np.ones(n)}
+
+    class Analysis:
+        pass
+
+    analysis = Analysis()
+    analysis.table = table
+    figure = dict(figures.FIGURES)["e_vs_p"](figures._Ctx({}, analysis))
+    (legend,) = figure.legends
+    labels = [t.get_text() for t in legend.get_texts()]
+    assert any(label.startswith("not converged") for label in labels)
+    # one cross, over the unconverged run alone
+    crosses = [c for c in figure.axes[0].collections if len(c.get_offsets()) == 1
+               and c.get_offsets()[0][1] == 0.9]
+    assert crosses

@@ -262,6 +262,34 @@ def test_an_e_min_the_runs_do_not_pin_is_flagged_not_reported(tmp_path, capsys):
     assert any(n.startswith("e_min: not determined by the data") for n in fit["notes"])
 
 
+def test_an_e_min_no_run_comes_near_is_not_determined_even_inside_its_range():
+    # Only the six highest sigma_c: every run is loose, and the fitted e_min (0.61, near
+    # the truth 0.6 by luck of the curve's form) is pinned by no run at all.
+    runs = campaigns.runs_for(campaigns.TRUTHS["a"], np.random.default_rng(3),
+                              sigma_c=campaigns.SIGMA_C[6:])
+    out = scaling.analyse(runs, bootstrap=20).to_json()
+    assert out["e_min"]["n"] == 0
+    assert out["e_min"]["determined"] is False and out["e_min"]["value"] is None
+    assert "no run lies near the dense plateau" in out["e_min"]["not_determined"]
+
+
+def test_a_z_collapse_whose_step_lies_outside_the_runs_is_not_determined(tmp_path, capsys):
+    # sigma_c >= 0.26 MPa: the runs see only the top of the Z steps (at eta = 0.5).
+    runs = campaigns.runs_for(campaigns.TRUTHS["a"], np.random.default_rng(3),
+                              sigma_c=campaigns.SIGMA_C[5:])
+    fit = _fit_json(tmp_path, runs, "--bootstrap", "20")
+    printed = capsys.readouterr().out
+    z = fit["collapse_exponent_Z_minus"]
+    assert z["determined"] is False and "outside the runs' x range" in z["not_determined"]
+    assert not z["x_range"][0] <= z["model"]["x_0"] <= z["x_range"][1]
+    assert "collapse exponent of Z-  not determined by the data" in printed
+    # The full grid sees the steps: the exponents are determined there.
+    full = scaling.analyse(campaigns.runs_for(campaigns.TRUTHS["a"], np.random.default_rng(3)),
+                           bootstrap=20).to_json()
+    assert full["collapse_exponent_Z_minus"]["determined"]
+    assert full["collapse_exponent_Z_plus"]["determined"]
+
+
 def test_physical_plateaus_pass_and_unphysical_ones_are_named():
     good = scaling.EmaxFit(0.42, 0.06, 0.01, 0.84, 0.0)  # the shipped CPU campaign's law
     pressures, e_i = campaigns.PRESSURE, np.full(5, 1.72)
