@@ -26,11 +26,18 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 DATA = ROOT / "data"
 
+#: sigma_c of the iso-eta* line eta* = 0.1 at p = 0.1 MPa (sweeps/iso_eta_star.toml).
+ISO_LINE = (0.7071, 1.495, 3.162, 6.687, 14.14)
+
 #: (sweep file, campaign file, extra sweep arguments), one list per core, in order.
 QUEUES: list[list[tuple[str, str, list[str]]]] = [
     [
         ("iso_eta_star.toml", "iso_eta_star.h5", ["--configurations"]),
         ("size_trend.toml", "size_trend.h5", ["--only", "n_particles=2000"]),
+        # the iso-eta* line eta* = 0.1 at N = 2000, two seeds: the collapse against size
+        ("iso_eta_star.toml", "iso_eta_star_n2000.h5",
+         ["--set", "n_particles=2000", "--only", "seed=1", "--only", "seed=2",
+          *[arg for sc in ISO_LINE for arg in ("--only", f"sigma_c_mpa={sc}")]]),
         ("size_trend.toml", "size_trend.h5", ["--only", "n_particles=5000",
                                               "--only", 'dtype="float32"',
                                               "--only", "seed=1"]),
