@@ -5,6 +5,7 @@ lines at N = 500.
     python studies/reference_size.py run            # both cores; resumable: rerun after a stop
     python studies/reference_size.py run --queue 1  # one core's queue only
     python studies/reference_size.py table          # the tables of docs/reproduction.md
+    python studies/reference_size.py figure         # docs/figures/size_trend.png
 
 Each piece is one `jaxcompact sweep` with one pinned worker into its own campaign file
 under data/, so that a stopped run loses only the runs in flight and rerunning the same
@@ -34,16 +35,21 @@ QUEUES: list[list[tuple[str, str, list[str]]]] = [
     [
         ("iso_eta_star.toml", "iso_eta_star.h5", ["--configurations"]),
         ("size_trend.toml", "size_trend.h5", ["--only", "n_particles=2000"]),
+        # the dense point at the reference size in float64 (43 min of a core), beside the
+        # other queue's reference-size runs, in a file of its own (one writer per file)
+        ("reference_size.toml", "reference_size_dense.h5", ["--only", "sigma_c_mpa=0.02297"]),
         # the iso-eta* line eta* = 0.1 at N = 2000, two seeds: the collapse against size
         ("iso_eta_star.toml", "iso_eta_star_n2000.h5",
          ["--set", "n_particles=2000", "--only", "seed=1", "--only", "seed=2",
           *[arg for sc in ISO_LINE for arg in ("--only", f"sigma_c_mpa={sc}")]]),
         ("size_trend.toml", "size_trend.h5", ["--only", "n_particles=5000",
-                                              "--only", 'dtype="float32"',
+                                              "--only", 'dtype="float64"',
                                               "--only", "seed=1"]),
     ],
     [
-        ("reference_size.toml", "reference_size.h5", []),
+        ("reference_size.toml", "reference_size.h5", [
+            "--only", "sigma_c_mpa=118.0", "--only", "sigma_c_mpa=400.0",
+            "--only", "sigma_c_mpa=3.031"]),
         ("reference_size.toml", "reference_size.h5", ["--set", "seed=2"]),
     ],
 ]
@@ -94,8 +100,8 @@ POINTS = [
 SOURCES = {
     500: (["table1_cpu_p0.h5", "iso_eta_star.h5"], "float64"),
     2000: (["size_trend.h5"], "float64"),
-    5000: (["size_trend.h5"], "float32"),
-    17657: (["reference_size.h5"], "float32"),
+    5000: (["size_trend.h5"], "float64"),
+    17657: (["reference_size.h5", "reference_size_dense.h5"], ("float32", "float64")),
 }
 #: The regime map's runs of the default regime at N = 500 and 2000 (two seeds each).
 REGIME = {500: ["regime_agitation_p0_s1.h5", "regime_agitation_p0_s2.h5"],
@@ -117,7 +123,8 @@ def _load(names) -> list[dict]:
 
 
 def _at(runs, n, dtype, sigma_c, p, sigma_e) -> list[dict]:
-    found = [a for a in runs if a.get("n_particles") == n and a.get("dtype") == dtype
+    dtypes = (dtype,) if isinstance(dtype, str) else dtype
+    found = [a for a in runs if a.get("n_particles") == n and a.get("dtype") in dtypes
              and a.get("status") == "done" and _close(a["sigma_c_mpa"], sigma_c)
              and _close(a["pressure_mpa"], p) and _close(a["sigma_e_mpa"], sigma_e)]
     return sorted(found, key=lambda a: a["seed"])  # derived rows pair seeds by position
@@ -233,6 +240,40 @@ def table(args) -> int:
     return 0
 
 
+def figure(args) -> int:
+    """docs/figures/size_trend.png: the stiffness series and the plateau against N."""
+    from matplotlib.figure import Figure
+
+    runs_by_n = {n: (_load(files), dtype) for n, (files, dtype) in SOURCES.items()}
+    m = _measures(runs_by_n)
+    fig = Figure(figsize=(9.0, 3.6), layout="constrained")
+    left, right = fig.subplots(1, 2)
+    for ax, labels, x_of, xlabel, title in (
+            (left, [p for p in POINTS if p[0].startswith("sigma_c = 3.03")],
+             lambda p: p[3], r"$\sigma_e$ [MPa]", r"stiffness series, $\sigma_c$ = 3.03, p = 0.1"),
+            (right, [p for p in POINTS if p[0].startswith("plateau")],
+             lambda p: p[2], "p [MPa]", r"plateau, $\sigma_c$ = 118, $\sigma_e$ = 10$^4$")):
+        for n in SOURCES:
+            xs, ys, es = [], [], []
+            for point in labels:
+                values, _ = m[point[0]][n]["void_ratio"]
+                if values:
+                    xs.append(x_of(point))
+                    ys.append(np.mean(values))
+                    es.append(0.5 * np.ptp(values) if len(values) > 1 else 0.0)
+            if xs:
+                ax.errorbar(xs, ys, yerr=es, marker="o", capsize=3, label=f"N = {n}")
+        ax.set_xscale("log")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("void ratio e")
+        ax.set_title(title, fontsize=9)
+        ax.legend(fontsize=8, frameon=False)
+    out = ROOT / "docs" / "figures" / "size_trend.png"
+    fig.savefig(out, dpi=120)
+    print(f"written {out}")
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -241,6 +282,8 @@ def main(argv=None) -> int:
     r.set_defaults(func=run)
     sub.add_parser("table", help="print the tables of docs/reproduction.md").set_defaults(
         func=table)
+    sub.add_parser("figure", help="draw docs/figures/size_trend.png").set_defaults(
+        func=figure)
     args = parser.parse_args(argv)
     return args.func(args)
 
