@@ -66,23 +66,26 @@ def test_log_axis_margin_is_taken_in_decades(fig):
     assert np.log10(1e-3 / lo) == pytest.approx(0.24) and np.log10(hi / 1e3) == pytest.approx(0.24)
 
 
-def test_legend_markers_are_open_when_every_point_is_flagged():
+def _e_vs_p(**columns):
+    """The e-vs-p figure of four main-family runs at two sigma_c and two p."""
     n = 4
     table = {"run_id": np.array([f"r{i}" for i in range(n)]), "family": np.array(["main"] * n),
-             "flags": np.array(["not_converged"] * n, dtype=object),
-             "used": np.zeros(n, bool), "pressure": np.array([0.01, 0.1, 0.01, 0.1]),
+             "flags": np.array([""] * n, dtype=object), "used": np.ones(n, bool),
+             "pressure": np.array([0.01, 0.1, 0.01, 0.1]),
              "sigma_c": np.array([1.0, 1.0, 2.0, 2.0]), "sigma_e": np.full(n, 1e4),
              "void_ratio": np.array([1.0, 0.9, 1.1, 1.0]), "alpha_n": np.full(n, 0.25),
-             "eta_star": np.ones(n), "Z": np.full(n, 4.0), "Z_minus": np.ones(n)}
+             "eta_star": np.ones(n), "Z": np.full(n, 4.0), "Z_minus": np.ones(n), **columns}
 
     class Analysis:
         pass
 
     analysis = Analysis()
     analysis.table = table
-    ctx = figures._Ctx({}, analysis)
-    draw = dict(figures.FIGURES)["e_vs_p"]
-    figure = draw(ctx)
+    return dict(figures.FIGURES)["e_vs_p"](figures._Ctx({}, analysis))
+
+
+def test_legend_markers_are_open_when_every_point_is_flagged():
+    figure = _e_vs_p(flags=np.array(["not_converged"] * 4, dtype=object), used=np.zeros(4, bool))
     (legend,) = figure.legends
     handles = legend.legend_handles
     assert len(handles) == 3  # two sigma_c and "flagged (open)"
@@ -92,21 +95,7 @@ def test_legend_markers_are_open_when_every_point_is_flagged():
 
 def test_kept_unconverged_runs_have_their_own_style_named_in_the_legend():
     # As with --include-unconverged: the analysis uses them, but they are still moving.
-    n = 4
-    table = {"run_id": np.array([f"r{i}" for i in range(n)]), "family": np.array(["main"] * n),
-             "flags": np.array([""] * n, dtype=object), "used": np.ones(n, bool),
-             "converged": np.array([True, False, True, True]),
-             "pressure": np.array([0.01, 0.1, 0.01, 0.1]),
-             "sigma_c": np.array([1.0, 1.0, 2.0, 2.0]), "sigma_e": np.full(n, 1e4),
-             "void_ratio": np.array([1.0, 0.9, 1.1, 1.0]), "alpha_n": np.full(n, 0.25),
-             "eta_star": np.ones(n), "Z": np.full(n, 4.0), "Z_minus": np.ones(n)}
-
-    class Analysis:
-        pass
-
-    analysis = Analysis()
-    analysis.table = table
-    figure = dict(figures.FIGURES)["e_vs_p"](figures._Ctx({}, analysis))
+    figure = _e_vs_p(converged=np.array([True, False, True, True]))
     (legend,) = figure.legends
     labels = [t.get_text() for t in legend.get_texts()]
     assert any(label.startswith("not converged") for label in labels)
