@@ -27,12 +27,14 @@ import os
 import shutil
 import subprocess
 import time
+from importlib import metadata
 from pathlib import Path
 from typing import Any
 
 import h5py
 import numpy as np
 
+from . import __version__
 from .scene import InputError
 
 SCHEMA_VERSION = 1
@@ -70,10 +72,6 @@ PROVENANCE_KEYS = ("jaxcompact_version", "git_commit", "jax_version", "jaxlib_ve
 @functools.cache
 def provenance() -> dict[str, str]:
     """The code that makes runs in this process (see :data:`PROVENANCE_KEYS`)."""
-    from importlib import metadata
-
-    from . import __version__
-
     def version(name: str) -> str:
         try:
             return metadata.version(name)

@@ -40,12 +40,13 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import h5py
 import jax
 
 from .batch import Batch, shape_key
 from .integrate import TRACES
 from .scene import KEYS, InputError, Scene, SceneError, read_toml, suggest, unknown_key
-from .store import CampaignStore, run_id
+from .store import CampaignStore, _plain, run_id
 from .system import refused_result
 from .workers import SINGLE_THREAD_XLA, WORKER_BATCH, run_processes
 
@@ -266,10 +267,6 @@ def campaign_attrs(campaign: Campaign, out: str | Path, append: bool) -> dict[st
     out = Path(out)
     if not out.exists():
         return attrs
-    import h5py
-
-    from .store import _plain
-
     try:
         with h5py.File(out, "r") as fh:
             held = {k: _plain(v) for k, v in fh.attrs.items()}
