@@ -462,8 +462,11 @@ def cmd_show(args) -> int:
                                           for _, attrs in rows]), f)
                    for h, a, _, f in columns]
         rid_width = max([6] + [len(rid) for rid, _ in rows])
-        # Then the varying keys, the last first: status, conv, e and Z always stay.
-        optional = list(SHOW_OPTIONAL) + [SHOW_SHORT.get(k, k) for k in reversed(varying)]
+        # A status column of "done" alone says what the footer's count says: it goes
+        # first.  Then the varying keys, the last first: conv, e and Z always stay.
+        all_done = all(attrs.get("status") == "done" for _, attrs in rows)
+        optional = (["status"] if all_done else []) + list(SHOW_OPTIONAL) + [
+            SHOW_SHORT.get(k, k) for k in reversed(varying)]
         for name in optional:
             if rid_width + sum(w + 1 for _, _, w, _ in columns) <= _columns():
                 break

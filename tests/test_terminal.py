@@ -58,10 +58,11 @@ def test_show_fits_the_terminal_and_says_what_it_left_out(tmp_path, columns, cap
     text = capsys.readouterr().out
     assert max(len(line) for line in text.splitlines()) <= columns
     header = text.splitlines()[0].split()
-    assert {"alpha_n", "m_w/m", "e_i", "sigma_c", "e", "Z"} <= set(header)
+    assert {"alpha_n", "m_w/m", "e_i", "sigma_c", "conv", "e", "Z"} <= set(header)
     flat = " ".join(text.split())
     assert "m_w/m: wall_mass_ratio" in flat and "e_i: initial_void_ratio" in flat
     if columns == 80:
-        assert "Not shown, to fit 80 columns: Z-" in flat
+        # every run is done, so the status column goes first (the footer counts them)
+        assert "Not shown, to fit 80 columns: status, Z-" in flat
     assert main(["show", "--wide", str(_families(tmp_path))]) == 0
     assert "beta_minus" in capsys.readouterr().out
