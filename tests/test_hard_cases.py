@@ -90,14 +90,14 @@ def test_violent_soft_scene_widens_the_skin_and_narrows_it_once_calm():
 
 def _collapsing(**keys):
     # sigma_c/sigma_e = 0.45 at p = 1 MPa: an adhesive collapse far outside the rigid range.
-    scene = Scene.from_dict(dict(n_particles=60, seed=2, max_steps=4000, series_every=500,
+    scene = Scene.from_dict(dict(n_particles=N, seed=2, max_steps=4000, series_every=500,
                                  sigma_c_mpa=225.0, sigma_e_mpa=500.0, pressure_mpa=1.0,
                                  **keys))
     return Compaction(scene).run()
 
 
 def test_a_run_that_outruns_the_widest_skin_fails_naming_its_step():
-    # At dt_factor = 0.1 the collapse outruns even a 1.6 d skin after some 80 steps, inside
+    # At dt_factor = 0.1 the collapse outruns even a 1.6 d skin after some 70 steps, inside
     # the first chunk (the message once said "at step 0").
     s = _collapsing(dt_factor=0.1).scalars
     assert s["status"] == "failed" and s["steps"] > 0
