@@ -50,6 +50,13 @@ QUEUES: list[list[tuple[str, str, list[str]]]] = [
         ("reference_size.toml", "reference_size.h5", [
             "--only", "sigma_c_mpa=118.0", "--only", "sigma_c_mpa=400.0",
             "--only", "sigma_c_mpa=3.031"]),
+        # seed 2 where a run costs minutes: the plateau at p = 0.1 and 1, the soft end
+        ("reference_size.toml", "reference_size.h5", [
+            "--set", "seed=2", "--only", "sigma_c_mpa=118.0", "--only", "pressure_mpa=0.1",
+            "--only", "pressure_mpa=1.0"]),
+        ("reference_size.toml", "reference_size.h5", [
+            "--set", "seed=2", "--only", "sigma_c_mpa=3.031", "--only", "sigma_e_mpa=500.0",
+            "--only", "sigma_e_mpa=2236.0"]),
         ("reference_size.toml", "reference_size.h5", ["--set", "seed=2"]),
     ],
 ]
@@ -221,22 +228,26 @@ def table(args) -> int:
         print(f"| {label} | " + " | ".join(
             ", ".join(f"{v:.2f}" for v in times.get((n, label), [])) or "—" for n in sizes)
               + " |")
-    print("\nfloat32 against float64 at N = 2000 (same seed; the seeds' spread in float64 "
-          "beside it):\n")
+    print("\nfloat32 minus float64 at N = 2000, seeds 1 and 2 (float64's seed spread in "
+          "brackets):\n")
     runs = runs_by_n[2000][0]
-    print("| point | quantity | float32 - float64, seeds 1, 2 | float64 seed spread |")
-    print("|---|---|---|---|")
+    keys = ("void_ratio", "Z", "Z_plus", "Z_minus")
+    print("| point | " + " | ".join(("e" if k == "void_ratio" else k.replace("_plus", "+")
+                                      .replace("_minus", "-")) for k in keys) + " |")
+    print("|---|" + "---|" * len(keys))
     for label, sc, p, se in POINTS:
         single = {dt: {a["seed"]: a for a in _at(runs, 2000, dt, sc, p, se)}
                   for dt in ("float32", "float64")}
         seeds = sorted(set(single["float32"]) & set(single["float64"]))
         if not seeds:
             continue
-        for key in ("void_ratio", "Z", "Z_plus", "Z_minus"):
+        cells = []
+        for key in keys:
             diff = [single["float32"][s][key] - single["float64"][s][key] for s in seeds]
-            spread = [single["float64"][s][key] for s in single["float64"]]
-            print(f"| {label} | {key} | " + ", ".join(f"{d:+.4f}" for d in diff)
-                  + f" | {np.ptp(spread):.4f} |" if len(spread) > 1 else " | — |")
+            spread = [a[key] for a in single["float64"].values()]
+            cells.append(", ".join(f"{d:+.3f}" for d in diff)
+                         + (f" ({np.ptp(spread):.3f})" if len(spread) > 1 else ""))
+        print(f"| {label} | " + " | ".join(cells) + " |")
     return 0
 
 
