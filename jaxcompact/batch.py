@@ -326,8 +326,8 @@ class Batch:
         """Has member i's violent phase passed?  True when its largest one-step drift, of a
         particle or a wall, is below a quarter of the scenes' own skin: half the drift at
         which a fresh list at that skin is outrun, so that narrowing does not flip back at
-        once.  Measured on sigma_c/sigma_e = 0.24 at N = 500: the collapse is over within
-        its first thousand steps, and the rest of the run on a 1.6 d skin cost 30x a step."""
+        once.  Why it matters: at N = 500, sigma_c/sigma_e = 0.24, p = 0.01, a run left on a
+        1.6 d skin stepped at about 25 steps/s, against about a thousand on its own skin."""
         state = _row(self.states, i)
         params = _row(self.params, i)
         dt = float(params.dt)

@@ -397,6 +397,8 @@ class System:
         self.rebuilds = 0
         self.sublist_refreshes = 0
         self.sublist_fallbacks = 0
+        self.skin_widenings = 0  # set by the batch that ran it
+        self.stop_params = None  # the params with the scene's stop_ratio, once held
 
     def _allocate(self, positions, at_least: int = 0):
         nbrs = self.neighbor_fns.allocate(positions)
@@ -498,12 +500,13 @@ class System:
     def converged(self) -> bool:
         """The energy stop test at the scene's stop_ratio, evaluated exactly as inside the
         compiled loop (also once :meth:`hold_energy_test` has switched it off there)."""
-        return bool(converged(self.state, getattr(self, "stop_params", None) or self.params))
+        params = self.params if self.stop_params is None else self.stop_params
+        return bool(converged(self.state, params))
 
     def hold_energy_test(self) -> None:
         """Step on past a met energy test that does not count yet (``energy_counts``): the
         compiled loop no longer stops there, :meth:`converged` still tests it."""
-        if getattr(self, "stop_params", None) is None:
+        if self.stop_params is None:
             self.stop_params = self.params
             self.params = self.params._replace(
                 stop_ratio=self.jnp.zeros_like(self.params.stop_ratio))
@@ -560,7 +563,7 @@ class System:
             "contact_sublist_fallbacks": self.sublist_fallbacks,
             "final_skin": self.skin,
             # the skin returns to the scene's once a violent phase has passed: say it happened
-            "skin_widenings": getattr(self, "skin_widenings", 0),
+            "skin_widenings": self.skin_widenings,
         }
         scalars.update(measure.bulk_measures(
             np.asarray(state.positions, np.float64), walls[:3], walls[3:], contacts["i"],

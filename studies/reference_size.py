@@ -201,8 +201,9 @@ def _regime_times() -> dict:
 
 def table(args) -> int:
     runs_by_n = {n: (_load(files), dtype) for n, (files, dtype) in SOURCES.items()}
-    sizes = list(SOURCES)
     m = _measures(runs_by_n)
+    # a size with no run yet gets no column
+    sizes = [n for n in SOURCES if any(m[label][n]["void_ratio"][0] for label, *_ in POINTS)]
     head = "| | " + " | ".join(f"N = {n}" for n in sizes) + " |"
     rule = "|---|" + "---|" * len(sizes)
     print("Void ratio e of the deciding points (mean ± half the seeds' range; * a run at "
