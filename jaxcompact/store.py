@@ -216,13 +216,19 @@ def first_copies(files) -> tuple[dict[str, dict[str, Any]], list[dict[str, Any]]
                 runs[rid] = run
                 continue
             kept = runs[rid]
-            differ = {k: (kept["attrs"].get(k), run["attrs"].get(k)) for k in RESULT_KEYS
-                      if not _same(kept["attrs"].get(k), run["attrs"].get(k))}
-            left_out.append({"run_id": rid, "used": kept.get("file", ""),
-                             "left_out": run.get("file", ""), "differ": differ,
-                             "commits": (kept["attrs"].get("git_commit", "unrecorded"),
-                                         run["attrs"].get("git_commit", "unrecorded"))})
+            left_out.append(_copies(rid, kept.get("file", ""), kept["attrs"],
+                                    run.get("file", ""), run["attrs"]))
     return runs, left_out
+
+
+def _copies(rid: str, used, kept: dict, other_file, other: dict) -> dict[str, Any]:
+    """The record of a run id held twice: the files, the result values in which the two
+    copies differ, and each copy's commit."""
+    return {"run_id": rid, "used": str(used), "left_out": str(other_file),
+            "differ": {k: (kept.get(k), other.get(k)) for k in RESULT_KEYS
+                       if not _same(kept.get(k), other.get(k))},
+            "commits": (kept.get("git_commit", "unrecorded"),
+                        other.get("git_commit", "unrecorded"))}
 
 
 def describe_copies(left_out: list[dict[str, Any]], most: int = 5) -> list[str]:
@@ -437,12 +443,7 @@ def _copy_record(rid: str, kept_file, other_file, other_group) -> dict[str, Any]
     with h5py.File(parts if parts.exists() else kept_file, "r") as fh:
         kept = {k: _plain(v) for k, v in fh["runs"][rid].attrs.items()}
     other = {k: _plain(v) for k, v in other_group.attrs.items()}
-    kept, other = failed_values(kept), failed_values(other)
-    return {"run_id": rid, "used": str(kept_file), "left_out": str(other_file),
-            "differ": {k: (kept.get(k), other.get(k)) for k in RESULT_KEYS
-                       if not _same(kept.get(k), other.get(k))},
-            "commits": (kept.get("git_commit", "unrecorded"),
-                        other.get("git_commit", "unrecorded"))}
+    return _copies(rid, kept_file, failed_values(kept), other_file, failed_values(other))
 
 
 def run_statuses(path: str | Path) -> dict[str, str]:
