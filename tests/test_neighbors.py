@@ -244,3 +244,57 @@ def test_lists_allocated_apart_share_their_static_structure():
     assert (a.max_occupancy, a.cell_list_capacity) == (b.max_occupancy, b.cell_list_capacity)
     assert jax.tree_util.tree_structure(a) == jax.tree_util.tree_structure(b)
     assert np.array_equal(np.asarray(b.update(x).idx), np.asarray(a.idx))
+
+
+def _brute_pairs(x, cutoff):
+    d = np.linalg.norm(x[:, None, :] - x[None, :, :], axis=-1)
+    np.fill_diagonal(d, np.inf)
+    return d
+
+
+def test_cell_sorted_build_finds_every_pair_of_a_brute_force_search():
+    """Every pair closer than the cutoff, and no other, in each row, for centres inside,
+    on the edge of and far outside the cell grid (walls that moved out); the list of a
+    row holds each partner once."""
+    from jaxcompact.neighbors import make_neighbor_fns
+
+    rng = np.random.default_rng(3)
+    box = np.array([6.0, 5.0, 7.0])
+    x = rng.uniform(0.0, 1.0, (400, 3)) * box
+    x[:10] = rng.uniform(-3.0, 10.0, (10, 3))  # outside the grid's margin
+    x[10:14] = x[14:18] + 1e-3  # near-coincident pairs
+    skin = 0.3
+    fns = make_neighbor_fns(box, skin)
+    nbrs = fns.allocate(jnp.asarray(x))
+    assert not bool(nbrs.did_buffer_overflow)
+    moved = x + rng.normal(0.0, 0.05, x.shape)
+    fresh = jax.jit(lambda nb, y: nb.update(y))(nbrs, jnp.asarray(moved))
+    for positions, lists in ((x, nbrs), (moved, fresh)):
+        d = _brute_pairs(positions, 1.0 + skin)
+        idx = np.asarray(lists.idx)
+        n = len(positions)
+        for i in range(n):
+            row = idx[i][idx[i] < n]
+            assert len(set(row)) == len(row)
+            expected = set(np.nonzero(d[i] < 1.0 + skin - 1e-9)[0])
+            assert expected <= set(row)
+            assert np.all(d[i, row] < 1.0 + skin + 1e-9)
+
+
+def test_cell_sorted_build_reports_overflow_of_its_capacities():
+    """A list too narrow for a row, or candidate runs too short for a crowded cell, says
+    so (the caller reallocates) instead of dropping partners silently."""
+    import dataclasses
+
+    from jaxcompact.neighbors import make_neighbor_fns
+
+    rng = np.random.default_rng(4)
+    box = np.array([6.0, 6.0, 6.0])
+    x = jnp.asarray(rng.uniform(0.0, 1.0, (300, 3)) * box)
+    nbrs = make_neighbor_fns(box, 0.2).allocate(x)
+    crowded = x.at[:40].set(jnp.asarray(box / 2) + 0.01 * jnp.arange(40.0)[:, None])
+    assert bool(nbrs.update(crowded).did_buffer_overflow)
+    narrow = dataclasses.replace(nbrs, idx=nbrs.idx[:, :2], max_occupancy=2)
+    assert bool(narrow.update(x).did_buffer_overflow)
+    assert not bool(nbrs.update(x).did_buffer_overflow)
+
