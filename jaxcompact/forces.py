@@ -27,6 +27,20 @@ from .contact import (
 from .walls import forces_on_walls, nearest_walls
 
 
+class TieredList(NamedTuple):
+    """A contact list in two tiers: every row's first partners in a narrow Dense list, and
+    the further partners of the few rows that have more in a short list of those rows.
+
+    Within 0.05 d of contact a row holds 4.6 partners on average at N = 17 657 but up to
+    10, and a Dense list pads every row to the fullest; with 6 slots for all and the rest
+    for the 8 % of rows that need them, the law runs on 6.4 slots per particle instead of
+    10-12 (docs/performance.md, "The tiered contact list")."""
+
+    main: jnp.ndarray  # (N, W1) partners, N = none
+    rows: jnp.ndarray  # (K,) particles with more than W1 partners, N = none
+    rest: jnp.ndarray  # (K, W2) their further partners, N = none
+
+
 class ForceResult(NamedTuple):
     forces: jnp.ndarray  # (N, 3)
     torques: jnp.ndarray  # (N, 3)
@@ -147,14 +161,38 @@ def pair_forces(positions, velocities, spins, idx, history, params, physics: Phy
         velocities, spins = velocities.astype(low), spins.astype(low)
         predicted = None if predicted is None else predicted.astype(low)
         law = ContactParams(*(jnp.asarray(x, low) for x in law))
-    force, torque, history, energy = _pair_rows(
-        positions, velocities, spins, predicted, None, idx, history, law, physics)
+    if isinstance(idx, TieredList):
+        force, torque, history, energy = _tiered_rows(
+            positions, velocities, spins, predicted, idx, history, law, physics)
+    else:
+        force, torque, history, energy = _pair_rows(
+            positions, velocities, spins, predicted, None, idx, history, law, physics)
     energy = 0.5 * energy
     if physics.pair_float32:
         dt = positions.dtype
         force, energy = force.astype(dt), energy.astype(dt)
         torque = None if torque is None else torque.astype(dt)
     return force, torque, history, energy
+
+
+def _tiered_rows(positions, velocities, spins, predicted, tiers: TieredList, history, law,
+                 physics: Physics):
+    """:func:`_pair_rows` on a :class:`TieredList`; ``history`` = (main, rest) springs,
+    (3, W1, N) and (3, W2, K).  Each row's sum is its main slots' chain plus, for the rows
+    listed, their further slots' chain."""
+    n = positions.shape[0]
+    main_springs, rest_springs = (None, None) if history is None else history
+    force, torque, main, energy = _pair_rows(
+        positions, velocities, spins, predicted, None, tiers.main, main_springs, law, physics)
+    at = jnp.minimum(tiers.rows, n - 1)  # a padding row has no partners: it adds zeros
+    own = (positions[at], velocities[at], spins[at],
+           None if predicted is None else predicted[at])
+    f_rest, t_rest, rest, e_rest = _pair_rows(
+        positions, velocities, spins, predicted, own, tiers.rest, rest_springs, law, physics)
+    force = force.at[tiers.rows].add(f_rest, mode="drop")
+    if torque is not None:
+        torque = torque.at[tiers.rows].add(t_rest, mode="drop")
+    return force, torque, None if history is None else (main, rest), energy + e_rest
 
 
 def _pair_rows(positions, velocities, spins, predicted, own, idx, history, law,

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from .contact import Physics
-from .forces import pair_geometry, total_forces
+from .forces import TieredList, pair_geometry, total_forces
 from .neighbors import remap_history
 from .state import Params, State
 from .walls import near_wall_slots, pressure_forces
@@ -193,6 +193,44 @@ DENSE_LIST_WIDTH = 32
 NARROW_SUBLIST_WIDTH = 10
 
 
+#: The tiered contact list (forces.TieredList): 6 slots for every row, and the further
+#: partners of at most 15 % of the rows.  Within the 0.05 d margin at N = 17 657 (step
+#: 3000) 7.9 % of the rows held more than 6 partners, 1.1 % more than 7; a step on the
+#: tiers cost 0.64 of the 10-slot sub-list's (docs/performance.md).  A period with more
+#: such rows steps on the plain sub-list.
+TIER_WIDTH = 6
+TIER_ROWS = 0.15
+
+
+def tier_rows(n: int) -> int:
+    """Rows of the second tier for N particles (static)."""
+    return max(1, math.ceil(TIER_ROWS * n))
+
+
+def split_tiers(sub, springs, count, width: int, rows: int):
+    """The sub-list ``sub`` (N, W) and its springs (3, W, N) as a :class:`TieredList` of
+    ``width`` main slots and at most ``rows`` further rows, and its springs (main, rest);
+    ``count`` (N,) are the rows' partners."""
+    n = sub.shape[0]
+    listed = jnp.nonzero(count > width, size=rows, fill_value=n)[0].astype(jnp.int32)
+    at, real = jnp.minimum(listed, n - 1), listed < n
+    rest = jnp.where(real[:, None], sub[at, width:], n).astype(sub.dtype)
+    tiers = TieredList(sub[:, :width], listed, rest)
+    if springs is None:
+        return tiers, None
+    far = jnp.where(real[None, None, :], springs[:, width:][:, :, at], 0.0)
+    return tiers, (springs[:, :width], far.astype(springs.dtype))
+
+
+def join_tiers(springs, listed, n: int):
+    """(main, rest) springs of a :class:`TieredList` back to the sub-list's (3, W, N)."""
+    if springs is None:
+        return None
+    main, rest = springs
+    full = jnp.concatenate([main, jnp.zeros((3, rest.shape[1], n), main.dtype)], axis=1)
+    return full.at[:, main.shape[1]:, listed].set(rest, mode="drop")
+
+
 def contact_width(list_width: int) -> int:
     """Slots of the contact sub-list for a neighbour list ``list_width`` wide (static).
 
@@ -262,7 +300,7 @@ def springs_to_list(history, inv):
 
 @functools.cache
 def make_advance(physics: Physics, skin: float, margin: float = CONTACT_MARGIN,
-                 width: int | None = None):
+                 width: int | None = None, use_tiers: bool = True):
     """Compiled ``advance(state, neighbors, params, n_steps) -> (state, neighbors, info)``.
 
     Runs up to ``n_steps`` steps (a traced number, so chunk length never recompiles).
@@ -281,6 +319,12 @@ def make_advance(physics: Physics, skin: float, margin: float = CONTACT_MARGIN,
     fits :data:`NARROW_SUBLIST_WIDTH` slots runs on a sub-list that narrow.  ``width``: the
     sub-list's slots, None for :func:`contact_width` of the list's width and the narrow
     one below it (benchmarks compare others: a fixed width is the only one).
+
+    A period in which at most :func:`tier_rows` rows hold more than :data:`TIER_WIDTH`
+    partners within the margin steps on the sub-list split in two tiers
+    (:class:`~jaxcompact.forces.TieredList`; ``use_tiers``): the same pairs, each row's sum
+    its first slots' chain plus its further slots' chain, so equal to the plain sub-list's
+    to rounding.
     """
     half_skin = 0.5 * skin
     fixed_width = width
@@ -291,6 +335,9 @@ def make_advance(physics: Physics, skin: float, margin: float = CONTACT_MARGIN,
         width = contact_width(neighbors.idx.shape[1]) if fixed_width is None else fixed_width
         narrow = min(width, NARROW_SUBLIST_WIDTH) if fixed_width is None else width
         use_sublist = margin > 0 and width < neighbors.idx.shape[1]
+        n = neighbors.idx.shape[0]
+        rows = tier_rows(n)
+        tiered = use_tiers and fixed_width is None and width > TIER_WIDTH
 
         def running(s):
             return (s.step < limit) & ~converged(s, params) & ~blown_up(s)
@@ -324,11 +371,24 @@ def make_advance(physics: Physics, skin: float, margin: float = CONTACT_MARGIN,
                         return t._replace(history=springs_to_list(t.history, inv))
                     return run
 
+                def with_tiers(s):
+                    sel, inv, sub, _ = pack_sublist(nbrs.idx, keep, place, width)
+                    tiers, springs = split_tiers(sub, springs_to_sublist(s.history, sel),
+                                                 place[-1] + 1, TIER_WIDTH, rows)
+                    t = s._replace(history=springs)
+                    t = lax.while_loop(sub_cond, lambda t: step(t, tiers, params, physics), t)
+                    springs = join_tiers(t.history, tiers.rows, n)
+                    return t._replace(history=springs_to_list(springs, inv))
+
                 branches = [lambda s: on_full_list(s, nbrs), with_sublist(width)]
                 choice = jnp.where(over, 0, 1)
                 if narrow < width:
                     branches.append(with_sublist(narrow))
                     choice = jnp.where(~over & (widest <= narrow), 2, choice)
+                if tiered:
+                    crowded = jnp.sum(place[-1] + 1 > TIER_WIDTH)
+                    branches.append(with_tiers)
+                    choice = jnp.where(~over & (crowded <= rows), len(branches) - 1, choice)
                 s = lax.switch(choice, branches, s)
                 return s, refreshes + 1, fallbacks + over.astype(jnp.int32)
 

@@ -298,3 +298,43 @@ def test_cell_sorted_build_reports_overflow_of_its_capacities():
     assert bool(narrow.update(x).did_buffer_overflow)
     assert not bool(nbrs.update(x).did_buffer_overflow)
 
+
+def test_tiered_sublist_steps_equal_the_plain_sublists(monkeypatch):
+    """Every sub-list period on two tiers (2 main slots, every row allowed further ones)
+    against the plain sub-list: the same pairs summed in another order, so the same chunk
+    to rounding; and one force evaluation on the tiers, whose second tier holds real
+    contacts, equals the plain sub-list's."""
+    import jaxcompact.integrate as integrate
+    from jaxcompact.forces import TieredList
+
+    base = squeezed_gas(skin=0.3, capacity_multiplier=3.0)
+    base.advance_steps(1000)
+    steps = jnp.asarray(1500)
+    plain = make_advance.__wrapped__(base.physics, base.skin, use_tiers=False)(
+        base.state, base.neighbors, base.params, steps)[0]
+    monkeypatch.setattr(integrate, "TIER_WIDTH", 2)
+    monkeypatch.setattr(integrate, "TIER_ROWS", 1.0)
+    state, _, info = make_advance.__wrapped__(base.physics, base.skin)(
+        base.state, base.neighbors, base.params, steps)
+    assert int(info.refreshes) > 20 and int(info.fallbacks) == 0
+    for key in ("positions", "spins", "history", "walls"):
+        assert np.allclose(getattr(state, key), getattr(plain, key), rtol=0, atol=1e-10), key
+
+    s, n = base.state, base.scene.n_particles
+    width = contact_width(base.neighbors.idx.shape[1])
+    sel, _, sub, over = contact_sublist(s.positions, base.neighbors.idx,
+                                        integrate.CONTACT_MARGIN, width)
+    assert not bool(over)
+    springs = springs_to_sublist(s.history, sel)
+    count = jnp.sum(sub < n, axis=1)
+    tiers, split = integrate.split_tiers(sub, springs, count, 2, n)
+    assert isinstance(tiers, TieredList) and int(jnp.sum(tiers.rest < n)) > 10
+    assert np.array_equal(np.asarray(integrate.join_tiers(split, tiers.rows, n)),
+                          np.asarray(springs))
+    one = compute_forces(s._replace(history=springs), sub, base.params, base.physics)
+    two = compute_forces(s._replace(history=split), tiers, base.params, base.physics)
+    assert np.allclose(two.forces, one.forces, rtol=0, atol=1e-13)
+    assert np.allclose(two.torques, one.torques, rtol=0, atol=1e-13)
+    assert np.allclose(integrate.join_tiers(two.history, tiers.rows, n), one.history,
+                       rtol=0, atol=1e-15)
+    assert np.isclose(float(two.elastic), float(one.elastic), rtol=1e-13)
