@@ -185,21 +185,19 @@ CONTACT_MARGIN = 0.05
 DENSE_SUBLIST_WIDTH = 12
 DENSE_LIST_WIDTH = 32
 
-#: A period whose widest row fits this many slots runs on a sub-list this narrow instead
-#: (one more compiled step loop): the widest row within the margin held 9-10 partners
-#: at N = 17 657, and a step's cost grows faster than its width once the (slot, N)
-#: arrays leave the core's cache (10 slots: 0.84 of 12 in float32).  A whole N = 17 657
-#: float32 run took 0.90 of the wall time on it, the same end to the bit.
-NARROW_SUBLIST_WIDTH = 10
-
-
 #: The tiered contact list (forces.TieredList): 6 slots for every row, and the further
 #: partners of at most 15 % of the rows.  Within the 0.05 d margin at N = 17 657 (step
 #: 3000) 7.9 % of the rows held more than 6 partners, 1.1 % more than 7; a step on the
 #: tiers cost 0.64 of the 10-slot sub-list's (docs/performance.md).  A period with more
-#: such rows steps on the plain sub-list.
+#: such rows steps on the plain sub-list.  The tiers took the place of a 10-slot sub-list
+#: for periods whose widest row fits it: every variant is one more compiled step loop,
+#: and XLA:CPU maps memory for each compiled kernel (a process may hold 65 530 maps).
 TIER_WIDTH = 6
 TIER_ROWS = 0.15
+#: The tiers only from this N on: at N = 500, 2000 and 5000 a step on them cost 1.1-1.5x
+#: the plain sub-list's (benchmarks/tiered_list.py), and they make a compiled chunk 1.7x
+#: as long to compile.
+TIER_MIN_N = 10_000
 
 
 def tier_rows(n: int) -> int:
@@ -315,10 +313,9 @@ def make_advance(physics: Physics, skin: float, margin: float = CONTACT_MARGIN,
     The springs move to the sub-list's slots and back exactly; the forces are the same sums
     in the same order, so the trajectory equals the full list's to rounding.  A period in
     which some row has more than the sub-list's width within the margin, or a particle
-    would drift margin/2 in one step, runs on the full list instead; one whose widest row
-    fits :data:`NARROW_SUBLIST_WIDTH` slots runs on a sub-list that narrow.  ``width``: the
-    sub-list's slots, None for :func:`contact_width` of the list's width and the narrow
-    one below it (benchmarks compare others: a fixed width is the only one).
+    would drift margin/2 in one step, runs on the full list instead.  ``width``: the
+    sub-list's slots, None for :func:`contact_width` of the list's width (benchmarks
+    compare others: a fixed width also switches the tiers off).
 
     A period in which at most :func:`tier_rows` rows hold more than :data:`TIER_WIDTH`
     partners within the margin steps on the sub-list split in two tiers
@@ -333,11 +330,10 @@ def make_advance(physics: Physics, skin: float, margin: float = CONTACT_MARGIN,
         TRACES[(physics, skin, 1)] += 1  # runs only when traced: counts compilations
         limit = state.step + n_steps
         width = contact_width(neighbors.idx.shape[1]) if fixed_width is None else fixed_width
-        narrow = min(width, NARROW_SUBLIST_WIDTH) if fixed_width is None else width
         use_sublist = margin > 0 and width < neighbors.idx.shape[1]
         n = neighbors.idx.shape[0]
         rows = tier_rows(n)
-        tiered = use_tiers and fixed_width is None and width > TIER_WIDTH
+        tiered = use_tiers and fixed_width is None and width > TIER_WIDTH and n >= TIER_MIN_N
 
         def running(s):
             return (s.step < limit) & ~converged(s, params) & ~blown_up(s)
@@ -382,13 +378,10 @@ def make_advance(physics: Physics, skin: float, margin: float = CONTACT_MARGIN,
 
                 branches = [lambda s: on_full_list(s, nbrs), with_sublist(width)]
                 choice = jnp.where(over, 0, 1)
-                if narrow < width:
-                    branches.append(with_sublist(narrow))
-                    choice = jnp.where(~over & (widest <= narrow), 2, choice)
                 if tiered:
                     crowded = jnp.sum(place[-1] + 1 > TIER_WIDTH)
                     branches.append(with_tiers)
-                    choice = jnp.where(~over & (crowded <= rows), len(branches) - 1, choice)
+                    choice = jnp.where(~over & (crowded <= rows), 2, choice)
                 s = lax.switch(choice, branches, s)
                 return s, refreshes + 1, fallbacks + over.astype(jnp.int32)
 

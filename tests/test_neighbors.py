@@ -173,25 +173,26 @@ def test_contact_sublist_steps_equal_the_full_lists_and_fall_back_when_it_cannot
         assert np.allclose(state.walls, full[0].walls, rtol=0, atol=1e-11)
 
 
-def test_sublist_periods_of_either_width_equal_the_full_lists(monkeypatch):
-    """With the narrow width cut to 3 slots, a squeezed gas starts on the narrow sub-list
-    and ends with rows too crowded for it, whose periods must run on the wider sub-list
-    (a narrow one would drop contacts): the chunk still ends where the full list's does."""
+def test_sublist_periods_on_tiers_or_not_equal_the_full_lists(monkeypatch):
+    """With the tiers' first tier cut to 3 slots, a squeezed gas starts with few enough
+    rows beyond 3 partners to step on the tiers and ends with too many, whose periods must
+    run on the plain sub-list: the chunk still ends where the full list's does."""
     import jaxcompact.integrate as integrate
 
     base = squeezed_gas(skin=0.3, capacity_multiplier=3.0)
     steps = jnp.asarray(1500)
     full = make_advance(base.physics, base.skin, 0.0)(base.state, base.neighbors,
                                                       base.params, steps)[0]
-    monkeypatch.setattr(integrate, "NARROW_SUBLIST_WIDTH", 3)
-    # Built outside make_advance's cache, so no later test gets this narrow width.
+    monkeypatch.setattr(integrate, "TIER_WIDTH", 3)
+    monkeypatch.setattr(integrate, "TIER_MIN_N", 0)
+    # Built outside make_advance's cache, so no later test gets these tiers.
     advance = make_advance.__wrapped__(base.physics, base.skin)
     state, nbrs, info = advance(base.state, base.neighbors, base.params, steps)
-    widest = jax.jit(lambda s, idx: jnp.max(integrate.within_margin(
-        s.positions, idx, integrate.CONTACT_MARGIN)[1][-1]) + 1)
-    # The gas starts on the narrow sub-list and ends too crowded for it.
-    assert int(widest(base.state, base.neighbors.idx)) <= 3
-    assert int(widest(state, nbrs.idx)) > 3
+    crowded = jax.jit(lambda s, idx: jnp.sum(integrate.within_margin(
+        s.positions, idx, integrate.CONTACT_MARGIN)[1][-1] + 1 > 3))
+    rows = integrate.tier_rows(base.scene.n_particles)
+    assert int(crowded(base.state, base.neighbors.idx)) <= rows
+    assert int(crowded(state, nbrs.idx)) > rows
     assert int(info.refreshes) > 20 and int(info.fallbacks) == 0
     for key in ("positions", "spins", "history", "walls"):
         assert np.allclose(getattr(state, key), getattr(full, key), rtol=0, atol=1e-10), key
@@ -314,6 +315,7 @@ def test_tiered_sublist_steps_equal_the_plain_sublists(monkeypatch):
         base.state, base.neighbors, base.params, steps)[0]
     monkeypatch.setattr(integrate, "TIER_WIDTH", 2)
     monkeypatch.setattr(integrate, "TIER_ROWS", 1.0)
+    monkeypatch.setattr(integrate, "TIER_MIN_N", 0)
     state, _, info = make_advance.__wrapped__(base.physics, base.skin)(
         base.state, base.neighbors, base.params, steps)
     assert int(info.refreshes) > 20 and int(info.fallbacks) == 0
