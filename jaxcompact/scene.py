@@ -154,17 +154,17 @@ KEYS: dict[str, tuple[type | tuple[type, ...], Any, str]] = {
     "initial_state": (str, "", "HDF5 file with positions, velocities, optional spins, attr "
                       "box_m; or a run file of one run, which the run then continues"),
     "seed": (int, 0, "random seed of the packing and the velocity directions (>= 0)"),
-    "dt_factor": ((int, float), 0.05,
+    "dt_factor": ((int, float), 0.1,
                   "time step as a fraction of the binary contact time, (0, 0.2]"),
     "stop_ratio": ((int, float), 2.0e-7, "stop when KE/E_el falls below this (0: run max_steps)"),
     "stop_counts_rotation": (bool, True, "whether KE in the stop test includes spin energy"),
     "stop_rule": (str, "stationary", '"energy" (the KE/E_el test alone) or "stationary" (also '
                   "stop once e and Z stay within stationary_tol over stationary_window "
                   "steps); stop_ratio = 0 disables both"),
-    "stationary_window": (int, 20000, "steps over which e and Z must be stationary (>= 1)"),
+    "stationary_window": (int, 10000, "steps over which e and Z must be stationary (>= 1)"),
     "stationary_tol": ((int, float), 1.0e-3,
                        "relative range of e and Z allowed over the window, (0, 0.1]"),
-    "max_steps": (int, 1_000_000, "step cap (>= 1)"),
+    "max_steps": (int, 500_000, "step cap (>= 1)"),
     "dtype": (str, "float64", '"float64", "float32", or "mixed" (float64 state, positions and '
               "overlaps; the pair contact law after the overlap in float32)"),
     "skin": ((int, float), 0.2, "neighbour-list skin in diameters, (0, 2]"),

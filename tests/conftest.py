@@ -27,6 +27,34 @@ def pytest_configure(config):
         os.environ["JAX_COMPILATION_CACHE_DIR"] = _XLA_CACHE
 
 
+#: XLA:CPU maps memory for every compiled kernel, and a process may hold at most
+#: vm.max_map_count maps (65 530 by default): the whole suite in one process crossed it
+#: and crashed in a compilation-cache write (a segmentation fault).  Between test modules
+#: the compiled programs are dropped once the process holds this many; later tests reload
+#: what they need from the session's persistent cache.
+MAP_LIMIT = 40_000
+
+
+def _maps() -> int:
+    try:
+        with open(f"/proc/{os.getpid()}/maps") as handle:
+            return sum(1 for _ in handle)
+    except OSError:  # not Linux: no such limit to mind
+        return 0
+
+
+def pytest_runtest_teardown(item, nextitem):
+    if nextitem is not None and nextitem.module is item.module:
+        return
+    if _maps() > MAP_LIMIT:
+        import gc
+
+        import jax
+
+        jax.clear_caches()
+        gc.collect()
+
+
 def pytest_unconfigure(config):
     if _XLA_CACHE is not None:
         os.environ.pop("JAX_COMPILATION_CACHE_DIR", None)
@@ -34,8 +62,10 @@ def pytest_unconfigure(config):
 
 
 def scene_for(n: int, **keys) -> Scene:
+    # dt_factor pinned at the 0.05 these closed-form tests were written for (a contact
+    # spans 20 steps), apart from the scene default the campaigns chose.
     base = dict(n_particles=n, sigma_e_mpa=SIGMA_E, walls="fixed", stop_ratio=0.0,
-                max_steps=10**9, dtype="float64")
+                max_steps=10**9, dtype="float64", dt_factor=0.05)
     base.update(keys)
     return Scene.from_dict(base)
 
