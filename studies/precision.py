@@ -27,7 +27,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 from dt_choice import MEASURES, POINTS, _at, _stats
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -104,7 +103,8 @@ def table(args) -> int:
                     text = f"{mean:.3f}" + (f" ±{sem:.3f}" if len(here) > 1 else "")
                     if k != reference and ref_runs:
                         rmean, rsem, _ = _stats(ref_runs, key)
-                        floor = 2 * np.nanmax([sem, rsem])
+                        known = [x for x in (sem, rsem) if math.isfinite(x)]
+                        floor = 2 * max(known) if known else math.nan
                         if math.isfinite(floor):
                             ok = abs(mean - rmean) <= floor
                             passes[k][0] += ok
