@@ -176,6 +176,10 @@ def _neighbor_fns(box_lengths: tuple, skin: float, capacity_multiplier: float):
         return dataclasses.replace(neighbors, idx=idx.astype(neighbors.idx.dtype),
                                    reference_position=positions, error=error)
 
+    # An allocation's first build, compiled once per shape: run eagerly, its hundred-odd
+    # operations would each compile on their own for every new shape.
+    first_build = jax.jit(update_fn)
+
     def allocate(positions, extra_capacity: int = 0, **kwargs):
         """A list sized from ``positions``: its width the fullest row times the multiplier
         (plus ``extra_capacity``), its candidate runs likewise; a caller that finds it
@@ -190,7 +194,7 @@ def _neighbor_fns(box_lengths: tuple, skin: float, capacity_multiplier: float):
         seed = partition.NeighborList(
             jnp.full((n, width), n, jnp.int32), positions, empty, run_capacity, width,
             partition.NeighborListFormat.Dense, grid.size, None, update_fn)
-        return update_fn(positions, seed)
+        return first_build(positions, seed)
 
     return partition.NeighborListFns(allocate, lambda positions, nbrs, **kw: nbrs.update(
         positions, **kw))
