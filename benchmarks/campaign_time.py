@@ -34,6 +34,7 @@ import tomllib
 from pathlib import Path
 
 import numpy as np
+from whole_process import _literal
 
 ROOT = Path(__file__).resolve().parent.parent
 GRID_SWEEP = ROOT / "sweeps" / "table1_cpu_p0.toml"
@@ -57,18 +58,10 @@ def sample_points(grid_file: Path, count: int) -> list[dict]:
     return points, sum(int(a["steps"]) for a in runs), len(runs)
 
 
-def toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, str):
-        return f'"{v}"'
-    return repr(v)
-
-
 def write_sweep(path: Path, scene: dict, points: list[dict]) -> None:
-    lines = ["[scene]"] + [f"{k} = {toml_value(v)}" for k, v in scene.items()]
+    lines = ["[scene]"] + [f"{k} = {_literal(v)}" for k, v in scene.items()]
     for p in points:
-        lines += ["", "[[point]]"] + [f"{k} = {toml_value(p[k])}" for k in
+        lines += ["", "[[point]]"] + [f"{k} = {_literal(p[k])}" for k in
                                       ("sigma_c_mpa", "pressure_mpa", "sigma_e_mpa", "seed")]
     path.write_text("\n".join(lines) + "\n")
 
@@ -109,7 +102,7 @@ def large_cost(scene: dict, points: list[dict], steps: int, folder: Path) -> lis
                     **{x: p[x] for x in ("sigma_c_mpa", "pressure_mpa", "sigma_e_mpa",
                                          "seed")})
         path = folder / f"large_{k}.toml"
-        path.write_text("[scene]\n" + "\n".join(f"{a} = {toml_value(b)}"
+        path.write_text("[scene]\n" + "\n".join(f"{a} = {_literal(b)}"
                                                 for a, b in keys.items()) + "\n")
         env = dict(os.environ, XLA_FLAGS="--xla_cpu_multi_thread_eigen=false "
                    "intra_op_parallelism_threads=1")
