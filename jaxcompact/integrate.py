@@ -184,12 +184,16 @@ CONTACT_MARGIN = 0.05
 #: widened for deformable particles, keep 0.6 of their width (not measured).
 DENSE_SUBLIST_WIDTH = 12
 DENSE_LIST_WIDTH = 32
-#: The narrowest sub-list (lists up to 15 slots wide): the widest row within the margin
-#: held 8-9 partners at the stages measured at N = 500, 2000 and 5000, and a step costs in
-#: proportion to the slots, 0.89-0.92 of a 10-slot sub-list's at 9 (benchmarks/
-#: sublist_width.py; docs/performance.md).  A period with a fuller row steps on the full
-#: list: the same sums, so the trajectory does not depend on this width.
+#: The narrowest sub-list, and the whole sub-list of lists up to NARROW_LIST_WIDTH slots:
+#: the widest row within the margin held 8-9 partners at the stages measured at N = 500,
+#: 2000 and 5000, and a step costs in proportion to the slots, 0.89-0.92 of a 10-slot
+#: sub-list's at 9 (benchmarks/sublist_width.py; docs/performance.md).  A period with a
+#: fuller row steps on the full list: the same sums, so the trajectory does not depend on
+#: this width.
 SUBLIST_MIN_WIDTH = 9
+#: Lists are rounded up to a multiple of neighbors.LIST_QUANTUM, so the 13-15-slot lists of
+#: N = 500-17 657 are 16 wide; they keep the 9 slots they had unrounded.
+NARROW_LIST_WIDTH = 16
 
 #: The tiered contact list (forces.TieredList): 6 slots for every row, and the further
 #: partners of at most 15 % of the rows.  Within the 0.05 d margin at N = 17 657 (step
@@ -244,6 +248,8 @@ def contact_width(list_width: int) -> int:
     never correctness.  Capping the width at 12 for the 24-slot list of a whole N = 17 657
     run cost 0.82 of the run's wall time (0 fallbacks, the same e and Z to the bit;
     docs/performance.md)."""
+    if list_width <= NARROW_LIST_WIDTH:
+        return SUBLIST_MIN_WIDTH
     width = max(SUBLIST_MIN_WIDTH, math.ceil(0.6 * list_width))
     if list_width <= DENSE_LIST_WIDTH:
         width = min(width, DENSE_SUBLIST_WIDTH)

@@ -31,6 +31,19 @@ warnings.filterwarnings("ignore", message="scatter inputs have incompatible type
 
 #: Headroom of the cell grid around the initial box (walls may move outward at low p).
 BOX_MARGIN = 0.1
+#: A list's width and its candidate runs are rounded up to a multiple of this.  Every new
+#: pair of capacities is a new compiled chunk, and the capacities follow each packing (at
+#: N = 500 seeds 1-4 gave candidate runs of 15, 14, 12 and 14 and lists 12, 11, 12 and 12
+#: wide), so unrounded the runs of one campaign re-traced their chunk run after run: 16
+#: runs of 4000 steps at N = 500 compiled 11 times, rounded 6 (whole process 0.91).  At
+#: N = 17 657 the longer runs and wider rows cost nothing measurable (build 0.97-0.98, step
+#: 0.997-1.04; docs/performance.md).
+LIST_QUANTUM = 4
+
+
+def round_up(count: int, quantum: int) -> int:
+    """``count`` rounded up to a multiple of ``quantum``."""
+    return -(-int(count) // quantum) * quantum
 
 
 def jax_md(*names: str):
@@ -182,13 +195,16 @@ def _neighbor_fns(box_lengths: tuple, skin: float, capacity_multiplier: float):
 
     def allocate(positions, extra_capacity: int = 0, **kwargs):
         """A list sized from ``positions``: its width the fullest row times the multiplier
-        (plus ``extra_capacity``), its candidate runs likewise; a caller that finds it
-        overflowed asks again with more ``extra_capacity``, which widens both."""
+        (plus ``extra_capacity``), its candidate runs likewise, both rounded up to a
+        multiple of LIST_QUANTUM; a caller that finds it overflowed asks again with more
+        ``extra_capacity``, which widens both."""
         n = positions.shape[0]
         runs = grid.run_occupancy(positions)
-        run_capacity = min(math.ceil(runs * capacity_multiplier) + 2 + extra_capacity, n)
+        run_capacity = min(round_up(math.ceil(runs * capacity_multiplier) + 2 + extra_capacity,
+                                    LIST_QUANTUM), n)
         occupancy = _occupancy(positions, grid, run_capacity)
-        width = min(int(int(occupancy) * capacity_multiplier + extra_capacity), n - 1)
+        width = min(round_up(int(int(occupancy) * capacity_multiplier + extra_capacity),
+                             LIST_QUANTUM), n - 1)
         width = max(width, 1)
         empty = partition.PartitionError(jnp.zeros((), jnp.uint8))
         seed = partition.NeighborList(

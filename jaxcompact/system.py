@@ -401,10 +401,11 @@ class System:
         self.stop_params = None  # the params with the scene's stop_ratio, once held
 
     def _allocate(self, positions, at_least: int = 0):
-        nbrs = self.neighbor_fns.allocate(positions)
-        if nbrs.idx.shape[1] < at_least:
-            nbrs = self.neighbor_fns.allocate(positions,
-                                              extra_capacity=at_least - nbrs.idx.shape[1])
+        at_least = min(at_least, positions.shape[0] - 1)  # a Dense list holds at most N - 1
+        nbrs, extra = self.neighbor_fns.allocate(positions), 0
+        while nbrs.idx.shape[1] < at_least:  # rounding may land short of at_least once
+            extra += at_least - nbrs.idx.shape[1]
+            nbrs = self.neighbor_fns.allocate(positions, extra_capacity=extra)
         if nbrs.did_buffer_overflow:
             raise RuntimeError("neighbour list allocation overflowed")
         return nbrs

@@ -17,7 +17,7 @@ from jaxcompact.integrate import (
     springs_to_sublist,
     step,
 )
-from jaxcompact.neighbors import remap_history
+from jaxcompact.neighbors import LIST_QUANTUM, remap_history
 
 from .conftest import make_compaction, reduced_fc
 from .test_energy import lattice_gas
@@ -67,6 +67,9 @@ def test_rebuilding_list_matches_all_pairs_reference():
     reference = all_pairs_reference(sim, steps)
     sim.advance_steps(steps)
     assert sim.rebuilds > 50  # the small skin forces a rebuild every few dozen steps
+    # capacities rounded up (fewer compiled shapes), and the list still every pair's
+    nbrs = sim.neighbors
+    assert nbrs.idx.shape[1] % LIST_QUANTUM == 0 and nbrs.cell_list_capacity % LIST_QUANTUM == 0
     assert sim.wall_contact_count() > 0
     assert len(sim.pair_contacts()["i"]) > 20
     assert np.allclose(sim.state.positions, reference.positions, rtol=0, atol=1e-10)

@@ -107,13 +107,19 @@ def test_a_run_in_a_batch_of_one_is_the_run_alone_whatever_ran_before(runs):
     from jaxcompact.simulation import Compaction
 
     single, _ = runs
-    scenes = campaign_scenes()
+    # A packing whose list is narrower than the campaign scenes' (8 slots against 12: list
+    # widths are rounded, so their own three packings give the same one).
+    narrow = Scene.from_dict({**BASE, "sigma_c_mpa": 10.0, "pressure_mpa": 1.0, "seed": 5,
+                              "max_steps": 500})
+    single = {**single, 5: Compaction(narrow).run()}
+    scenes = [*campaign_scenes(), narrow]
     widths = {s.seed: Compaction(s).neighbors.idx.shape[1] for s in scenes}
     # The widest list first, so that lists kept from it would be wider than the others' own.
     order = sorted(scenes, key=lambda s: -widths[s.seed])
     assert widths[order[0].seed] > widths[order[-1].seed]
     results = []
     Batch(order, 1, results.append).run()
+    assert sorted(r.scene.seed for r in results) == [0, 1, 2, 5]
     for result in results:
         alone = single[result.scene.seed]
         assert np.array_equal(result.final["positions"], alone.final["positions"])
@@ -123,12 +129,15 @@ def test_a_run_in_a_batch_of_one_is_the_run_alone_whatever_ran_before(runs):
             assert result.scalars[key] == alone.scalars[key]
 
 
-def test_list_overflow_in_a_batch_is_recovered(runs):
-    """A batch whose lists start with no headroom overflows as the box shrinks; it grows
-    them and redoes the steps, so no contact is dropped: the runs match the single ones."""
+def test_list_overflow_in_a_batch_is_recovered(runs, monkeypatch):
+    """A batch whose lists start with no headroom (no multiplier, no rounding) overflows as
+    the box shrinks; it grows them and redoes the steps, so no contact is dropped: the runs
+    match the single ones."""
+    from jaxcompact import neighbors
     from jaxcompact.batch import Batch
 
     single, _ = runs
+    monkeypatch.setattr(neighbors, "LIST_QUANTUM", 1)
     results = []
     Batch(campaign_scenes(), 2, results.append, capacity_multiplier=1.0).run()
     assert sum(r.scalars["neighbor_reallocations"] for r in results) > 0
