@@ -223,11 +223,22 @@ def _satisfied(pos: np.ndarray, lo: float, hi: np.ndarray, min_dist: float) -> b
     return bool(np.all(d >= min_dist))
 
 
+def _soft_sphere(dr, sigma, epsilon, alpha):
+    """jax-md's ``energy.soft_sphere`` (a float alpha), the same operations: importing
+    ``jax_md.energy`` imports flax, e3nn-jax and ml_collections for its neural-network
+    potentials, 1.4-2.0 s of every process that packs (a sweep's workers, ``jaxcompact
+    run``), for this one function."""
+    util = jax_md("util")
+    dr = dr / sigma
+    return util.safe_mask(dr < 1.0, lambda d: epsilon / alpha * (jnp.float32(1.0) - d) ** alpha,
+                          dr, jnp.float32(0.0))
+
+
 @functools.lru_cache(maxsize=8)
 def _relaxer(box: tuple, min_gap: float, wall_lo: tuple, wall_hi: tuple):
     """Builds the jitted pieces for one box; cached so that repeated calls whose
     neighbour-list capacities match reuse the compiled code."""
-    energy, minimize, partition, space = jax_md("energy", "minimize", "partition", "space")
+    minimize, partition, space = jax_md("minimize", "partition", "space")
 
     # float32 throughout, whatever the caller's x64 setting: it is faster, and
     # gives the same result either way. The hard constraints are checked
@@ -258,7 +269,7 @@ def _relaxer(box: tuple, min_gap: float, wall_lo: tuple, wall_hi: tuple):
         real = idx < pos.shape[0]
         other = pos[jnp.where(real, idx, 0)]
         dr = space.distance(pos[:, None, :] - other)
-        e = energy.soft_sphere(dr, sigma=f32(sigma), epsilon=f32(1.0), alpha=f32(2.0))
+        e = _soft_sphere(dr, f32(sigma), f32(1.0), f32(2.0))
         # Dense lists hold each pair twice.
         return 0.5 * jnp.sum(jnp.where(real, e, 0.0))
 
