@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .neighbors import jax_md, sharing_cell_lists
+from .neighbors import jax_md, round_up, sharing_cell_lists
 
 __all__ = [
     "MAX_PACKING_FRACTION",
@@ -335,7 +335,7 @@ def _relaxer(box: tuple, min_gap: float, wall_lo: tuple, wall_hi: tuple):
         return state, nbrs
 
     def bucket(capacity):
-        return -(-capacity // _CAPACITY_BUCKET) * _CAPACITY_BUCKET
+        return round_up(capacity, _CAPACITY_BUCKET)
 
     def allocate(pos, extra_capacity=0):
         # (Its cell-list closure is shared by every allocation: sharing_cell_lists.)
