@@ -195,6 +195,7 @@ SUBLIST_MIN_WIDTH = 9
 #: N = 500-17 657 are 16 wide; they keep the 9 slots they had unrounded.
 NARROW_LIST_WIDTH = 16
 
+
 #: The tiered contact list (forces.TieredList): 6 slots for every row, and the further
 #: partners of at most 15 % of the rows.  Within the 0.05 d margin at N = 17 657 (step
 #: 3000) 7.9 % of the rows held more than 6 partners, 1.1 % more than 7; a step on the
@@ -237,6 +238,26 @@ def join_tiers(springs, listed, n: int):
     main, rest = springs
     full = jnp.concatenate([main, jnp.zeros((3, rest.shape[1], n), main.dtype)], axis=1)
     return full.at[:, main.shape[1]:, listed].set(rest, mode="drop")
+
+
+#: The wider sub-lists only from this N on: at N = 60 one made a chunk 1.43x as long to
+#: compile (10.0 s against 7.0, no compilation cache), at N = 500 1.09x (6.8 s against
+#: 6.3), and small runs are short, so there the compilation is the larger part.
+WIDER_MIN_N = 500
+
+
+def wider_widths(width: int, list_width: int) -> tuple[int, ...]:
+    """Slots of the wider sub-lists (static) for the periods whose widest row within the
+    margin does not fit the ``width``-slot one: one slot more, and
+    :data:`DENSE_SUBLIST_WIDTH`, each if narrower than the list.
+
+    In the jammed state of the N = 500 grid's long runs the widest row held 10 partners,
+    one more than the 9-slot sub-list, at every sample taken, and a strongly cohesive run
+    (sigma_c = 400) held 12 on a 16-slot list for its first 50 000 steps.  Those periods
+    stepped on the whole 12- or 16-slot list: a step 1.3x and 1.85x the 9-slot sub-list's
+    (docs/performance.md).  An unused wider sub-list costs a step nothing measurable
+    (0.95 and 1.01).  Below :data:`WIDER_MIN_N` particles there are none."""
+    return tuple(w for w in sorted({width + 1, DENSE_SUBLIST_WIDTH}) if width < w < list_width)
 
 
 def contact_width(list_width: int) -> int:
@@ -310,7 +331,8 @@ def springs_to_list(history, inv):
 
 @functools.cache
 def make_advance(physics: Physics, skin: float, margin: float = CONTACT_MARGIN,
-                 width: int | None = None, use_tiers: bool = True):
+                 width: int | None = None, use_tiers: bool = True,
+                 wider: tuple[int, ...] | None = None):
     """Compiled ``advance(state, neighbors, params, n_steps) -> (state, neighbors, info)``.
 
     Runs up to ``n_steps`` steps (a traced number, so chunk length never recompiles).
@@ -325,7 +347,9 @@ def make_advance(physics: Physics, skin: float, margin: float = CONTACT_MARGIN,
     The springs move to the sub-list's slots and back exactly; the forces are the same sums
     in the same order, so the trajectory equals the full list's to rounding.  A period in
     which some row has more than the sub-list's width within the margin, or a particle
-    would drift margin/2 in one step, runs on the full list instead.  ``width``: the
+    would drift margin/2 in one step, runs on the narrowest of the wider sub-lists
+    ``wider`` that its widest row fits (None: :func:`wider_widths`; none with the tiers,
+    whose runs did not fall back), and on the full list when none does.  ``width``: the
     sub-list's slots, None for :func:`contact_width` of the list's width (benchmarks
     compare others: a fixed width also switches the tiers off).
 
@@ -346,6 +370,12 @@ def make_advance(physics: Physics, skin: float, margin: float = CONTACT_MARGIN,
         n = neighbors.idx.shape[0]
         rows = tier_rows(n)
         tiered = use_tiers and fixed_width is None and width > TIER_WIDTH and n >= TIER_MIN_N
+        if tiered:
+            spares = ()
+        elif wider is None:
+            spares = wider_widths(width, neighbors.idx.shape[1]) if n >= WIDER_MIN_N else ()
+        else:
+            spares = tuple(sorted(w for w in wider if width < w < neighbors.idx.shape[1]))
 
         def running(s):
             return (s.step < limit) & ~converged(s, params) & ~blown_up(s)
@@ -365,7 +395,8 @@ def make_advance(physics: Physics, skin: float, margin: float = CONTACT_MARGIN,
                 keep, place = within_margin(s.positions, nbrs.idx, margin)
                 reference = s.positions
                 widest = jnp.max(place[-1]) + 1
-                over = (widest > width) | drift_exceeds(s, params, reference, 0.5 * margin)
+                drifts = drift_exceeds(s, params, reference, 0.5 * margin)
+                over = (widest > width) | drifts
 
                 def sub_cond(t):
                     return inner_cond(t) & ~drift_exceeds(t, params, reference, 0.5 * margin)
@@ -390,12 +421,18 @@ def make_advance(physics: Physics, skin: float, margin: float = CONTACT_MARGIN,
 
                 branches = [lambda s: on_full_list(s, nbrs), with_sublist(width)]
                 choice = jnp.where(over, 0, 1)
+                full = over
                 if tiered:
                     crowded = jnp.sum(place[-1] + 1 > TIER_WIDTH)
                     branches.append(with_tiers)
                     choice = jnp.where(~over & (crowded <= rows), 2, choice)
+                for w in reversed(spares):  # the narrowest that fits wins
+                    branches.append(with_sublist(w))
+                    fits = ~drifts & (widest <= w)
+                    choice = jnp.where(over & fits, len(branches) - 1, choice)
+                    full = full & ~fits
                 s = lax.switch(choice, branches, s)
-                return s, refreshes + 1, fallbacks + over.astype(jnp.int32)
+                return s, refreshes + 1, fallbacks + full.astype(jnp.int32)
 
             zero = jnp.asarray(0, jnp.int32)
             return lax.while_loop(lambda c: inner_cond(c[0]), period, (s, zero, zero))

@@ -176,6 +176,29 @@ def test_contact_sublist_steps_equal_the_full_lists_and_fall_back_when_it_cannot
         assert np.allclose(state.walls, full[0].walls, rtol=0, atol=1e-11)
 
 
+def test_periods_whose_widest_row_overflows_the_sublist_step_on_the_wider_one():
+    """A sub-list one slot narrower than the widest row within the margin: every period
+    steps on the wider sub-list (none on the full list), and the chunk still ends where
+    the full list's does."""
+    import jaxcompact.integrate as integrate
+
+    base = squeezed_gas(skin=0.3, capacity_multiplier=3.0)
+    base.advance_steps(1000)
+    place = integrate.within_margin(base.state.positions, base.neighbors.idx,
+                                    integrate.CONTACT_MARGIN)[1]
+    widest = int(jnp.max(place[-1])) + 1
+    assert widest + 2 < base.neighbors.idx.shape[1]
+    steps = jnp.asarray(1500)
+    full = make_advance(base.physics, base.skin, 0.0)(base.state, base.neighbors,
+                                                      base.params, steps)[0]
+    state, _, info = make_advance(base.physics, base.skin, width=widest - 1,
+                                   wider=(widest + 2,))(
+        base.state, base.neighbors, base.params, steps)
+    assert int(info.refreshes) > 20 and int(info.fallbacks) == 0
+    for key in ("positions", "spins", "history", "walls"):
+        assert np.allclose(getattr(state, key), getattr(full, key), rtol=0, atol=1e-10), key
+
+
 def test_sublist_periods_on_tiers_or_not_equal_the_full_lists(monkeypatch):
     """With the tiers' first tier cut to 3 slots, a squeezed gas starts with few enough
     rows beyond 3 partners to step on the tiers and ends with too many, whose periods must
