@@ -1,11 +1,12 @@
 """The wider contact sub-lists against none, on one state of an N = 500 grid run.
 
-    python benchmarks/wider_sublists.py [--point 0.006778 0.1 44720] [--stage 100000]
-        [--steps 10000] [--repeats 5]
+    python benchmarks/wider_sublists.py [--point 0.006778 0.1 44720] [--n 500]
+        [--stage 100000] [--steps 10000] [--repeats 5]
 
 One point of the N = 500 main grid (``sweeps/table1_cpu_p0.toml``'s scene, with its stop
-rules switched off) advances to ``--stage``.  From there the same chunk is timed with the
-package's advance (the wider sub-lists of ``integrate.wider_widths``) and with none
+rules switched off; ``--n`` for another size) advances to ``--stage``.  From there the
+same chunk is timed with the package's advance (the wider sub-lists of
+``integrate.wider_widths``) and with none
 (``wider=()``: a period whose widest row within the margin overflows the sub-list steps on
 the full list), each compiled on its own and timed interleaved, as medians over
 ``--repeats``.  It prints the list's width, the widest row within the margin, each
@@ -40,19 +41,21 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--point", type=float, nargs=3, default=[0.006778, 0.1, 44720.0],
                         metavar=("SIGMA_C", "P", "SIGMA_E"), help="MPa")
+    parser.add_argument("--n", type=int, default=500)
     parser.add_argument("--stage", type=int, default=100_000)
     parser.add_argument("--steps", type=int, default=10_000, help="steps timed per chunk")
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
     keys = dict(tomllib.loads((ROOT / "sweeps" / "table1_cpu_p0.toml").read_text())["scene"])
     sigma_c, p, sigma_e = args.point
-    keys.update(sigma_c_mpa=sigma_c, pressure_mpa=p, sigma_e_mpa=sigma_e, stop_ratio=0.0,
-                stationary_window=10**7, max_steps=10**7)
+    keys.update(n_particles=args.n, sigma_c_mpa=sigma_c, pressure_mpa=p, sigma_e_mpa=sigma_e,
+                stop_ratio=0.0, stationary_window=10**7, max_steps=10**7)
     c = Compaction(Scene.from_dict(keys))
     c.advance_steps(args.stage)
     m = c.neighbors.idx.shape[1]
     place = within_margin(c.state.positions, c.neighbors.idx, CONTACT_MARGIN)[1]
-    print(f"N = 500 grid point sigma_c = {sigma_c:g}, p = {p:g}, sigma_e = {sigma_e:g} MPa at "
+    print(f"N = {args.n}, the grid point sigma_c = {sigma_c:g}, p = {p:g}, "
+          f"sigma_e = {sigma_e:g} MPa at "
           f"step {int(c.state.step)}: list {m} slots, sub-list {contact_width(m)}, widest row "
           f"within the margin {int(jnp.max(place[-1])) + 1}; {args.steps} steps per chunk, "
           f"medians of {args.repeats}")
