@@ -188,8 +188,8 @@ DENSE_LIST_WIDTH = 32
 #: the widest row within the margin held 8-9 partners at the stages measured at N = 500,
 #: 2000 and 5000, and a step costs in proportion to the slots, 0.89-0.92 of a 10-slot
 #: sub-list's at 9 (benchmarks/sublist_width.py; docs/performance.md).  A period with a
-#: fuller row steps on the full list: the same sums, so the trajectory does not depend on
-#: this width.
+#: fuller row (10 in the jammed state) steps on a wider sub-list (:func:`wider_widths`) or
+#: the full list: the same sums, so the trajectory depends on this width only by rounding.
 SUBLIST_MIN_WIDTH = 9
 #: Lists are rounded up to a multiple of neighbors.LIST_QUANTUM, so the 13-15-slot lists of
 #: N = 500-17 657 are 16 wide; they keep the 9 slots they had unrounded.
