@@ -241,7 +241,7 @@ def join_tiers(springs, listed, n: int):
 
 
 #: The wider sub-lists only from this N on: at N = 60 one made a chunk 1.43x as long to
-#: compile (10.0 s against 7.0, no compilation cache), at N = 500 1.09x (6.8 s against
+#: compile (10.2 s against 7.2, medians of three, no cache), at N = 500 1.09x (6.8 s against
 #: 6.3), and small runs are short, so there the compilation is the larger part.
 WIDER_MIN_N = 500
 
