@@ -195,7 +195,6 @@ SUBLIST_MIN_WIDTH = 9
 #: N = 500-17 657 are 16 wide; they keep the 9 slots they had unrounded.
 NARROW_LIST_WIDTH = 16
 
-
 #: The tiered contact list (forces.TieredList): 6 slots for every row, and the further
 #: partners of at most 15 % of the rows.  Within the 0.05 d margin at N = 17 657 (step
 #: 3000) 7.9 % of the rows held more than 6 partners, 1.1 % more than 7; a step on the
