@@ -169,6 +169,20 @@ class ChunkInfo(NamedTuple):
     fallbacks: jnp.ndarray  # sub-list periods stepped on the full list instead (see below)
 
 
+#: XLA:CPU's preferred vector width for the step loops, in bits.  On this project's AVX-512
+#: machine XLA emits 256-bit vectors by default; with 512 a step took 0.90 of that one's at
+#: N = 500 and 0.92 at N = 2000 (float64, interleaved in one process; docs/performance.md).
+#: A CPU without AVX-512 keeps its own widest vectors: the setting is a preference.
+CPU_VECTOR_BITS = 512
+
+
+def compile_loop(fn):
+    """``jax.jit`` of a step loop, with :data:`CPU_VECTOR_BITS` when the backend is a CPU."""
+    if jax.default_backend() != "cpu":
+        return jax.jit(fn)
+    return jax.jit(fn, compiler_options={"xla_cpu_prefer_vector_width": CPU_VECTOR_BITS})
+
+
 #: How many times each compiled chunk was traced (one per shape; the sweep logs it).
 TRACES: collections.Counter = collections.Counter()
 
@@ -332,7 +346,15 @@ def springs_to_list(history, inv):
 def make_advance(physics: Physics, skin: float, margin: float = CONTACT_MARGIN,
                  width: int | None = None, use_tiers: bool = True,
                  wider: tuple[int, ...] | None = None):
-    """Compiled ``advance(state, neighbors, params, n_steps) -> (state, neighbors, info)``.
+    """:func:`advance_program`, compiled (:func:`compile_loop`)."""
+    return compile_loop(advance_program(physics, skin, margin, width, use_tiers, wider))
+
+
+def advance_program(physics: Physics, skin: float, margin: float = CONTACT_MARGIN,
+                    width: int | None = None, use_tiers: bool = True,
+                    wider: tuple[int, ...] | None = None):
+    """``advance(state, neighbors, params, n_steps) -> (state, neighbors, info)``, to be
+    compiled on its own (:func:`make_advance`) or inside a larger program.
 
     Runs up to ``n_steps`` steps (a traced number, so chunk length never recompiles).
     A list that overflows when rebuilt is never used: the chunk ends with the state and the
@@ -460,7 +482,7 @@ def make_advance(physics: Physics, skin: float, margin: float = CONTACT_MARGIN,
         return state, neighbors, ChunkInfo(overflow, rebuilds, idle >= 2, refreshes,
                                            fallbacks)
 
-    return jax.jit(advance)
+    return advance
 
 
 class BatchInfo(NamedTuple):
@@ -577,7 +599,7 @@ def make_batched_advance(physics: Physics, skin: float, batch: int):
         return states, neighbors, BatchInfo(overflow | late, rebuilds + closed, too_fast,
                                             none, none)
 
-    return jax.jit(advance)
+    return compile_loop(advance)
 
 
 def _width_one(physics: Physics, skin: float):
@@ -588,7 +610,7 @@ def _width_one(physics: Physics, skin: float):
     5.8-7.4 ms unbatched.  The slot axis is taken off and put back inside the compiled
     program: done eagerly, leaf by leaf, it cost 76 ms per chunk at N = 500 (9 % of a
     3000-step run)."""
-    single = make_advance(physics, skin)
+    single = advance_program(physics, skin)  # compile options go on the outer jit only
     row = functools.partial(jax.tree_util.tree_map, lambda x: x[0])
     stack = functools.partial(jax.tree_util.tree_map, lambda x: x[None])
 
@@ -599,7 +621,7 @@ def _width_one(physics: Physics, skin: float):
                                                     info.refreshes[None],
                                                     info.fallbacks[None])
 
-    return jax.jit(advance)
+    return compile_loop(advance)
 
 
 @functools.cache
