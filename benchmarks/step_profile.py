@@ -50,7 +50,7 @@ def add_slot_sum_option(parser: argparse.ArgumentParser) -> None:
 def apply_slot_sum(args) -> None:
     """``--slot-sum reduce``: the slot sums as the package did them before the chain."""
     if args.slot_sum == "reduce":
-        forces._per_particle = lambda vec: jnp.stack([jnp.sum(c, axis=0) for c in vec], axis=1)
+        forces._per_particle = lambda vec: jnp.stack([jnp.sum(c, axis=0) for c in vec], axis=0).T
 
 
 def compaction(args) -> tuple[Compaction, object, object]:

@@ -83,8 +83,13 @@ def slot_sum(values):
 
 
 def _per_particle(vec):
-    """Sum a 3-tuple of (slot, N) arrays over the slots into (N, 3)."""
-    return jnp.stack([slot_sum(c) for c in vec], axis=1)
+    """Sum a 3-tuple of (slot, N) arrays over the slots into (N, 3).
+
+    The sums are stacked component-first and transposed after: stacked along axis 1, XLA
+    fused the six chains into one loop over the (N, 3) result, whose inner axis is the
+    three components, and it did not vectorise along N.  A step took 0.92-0.94 of that
+    one's at N = 500 (float64, interleaved in one process; docs/performance.md)."""
+    return jnp.stack([slot_sum(c) for c in vec], axis=0).T
 
 
 def _apply_law(gap, normal, v_rel, history, params: ContactParams, *, friction: bool,
