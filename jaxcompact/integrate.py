@@ -170,8 +170,9 @@ class ChunkInfo(NamedTuple):
 
 
 #: XLA:CPU's preferred vector width for the step loops, in bits.  On this project's AVX-512
-#: machine XLA emits 256-bit vectors by default; with 512 a step took 0.90 of that one's at
-#: N = 500 and 0.92 at N = 2000 (float64, interleaved in one process; docs/performance.md).
+#: machine XLA's default timed like 256-bit vectors; with 512 a step took 0.90 of the
+#: default's at N = 500 and 0.92 at N = 2000 (float64, interleaved in one process;
+#: docs/performance.md).
 #: A CPU without AVX-512 keeps its own widest vectors: the setting is a preference.
 CPU_VECTOR_BITS = 512
 
