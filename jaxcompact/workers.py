@@ -40,9 +40,14 @@ WORKER_BATCH = 1
 
 #: How a worker starts: pinned first, so that every thread JAX starts inherits the core.
 #: The coordinator's own package comes first on the path, whatever the working directory.
+#: It ends with os._exit: the interpreter's own teardown, with XLA's compiled programs
+#: loaded, took 0.8 s a worker, which the coordinator waited for, worker after worker, at
+#: the campaign's end.  A worker holds nothing to write then (its results went over the
+#: pipe; only the coordinator writes the store).
 _START = ("import os, sys; os.sched_setaffinity(0, {int(sys.argv[1])}); "
           "sys.path.insert(0, sys.argv[3]); "
-          "from jaxcompact.workers import serve; serve(int(sys.argv[2]))")
+          "from jaxcompact.workers import serve; serve(int(sys.argv[2])); "
+          "sys.stdout.flush(); sys.stderr.flush(); os._exit(0)")
 _PACKAGE_PARENT = str(Path(__file__).resolve().parent.parent)
 
 #: Fresh workers started on one core after its worker died, before the core is left idle.
