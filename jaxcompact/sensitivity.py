@@ -120,7 +120,7 @@ class Differentiable:
         self.capacity_multiplier = capacity_multiplier
         self.compaction = Compaction(scene, configuration=configuration,
                                      capacity_multiplier=capacity_multiplier)
-        self.block = max(1, math.isqrt(steps))
+        self.block = checkpoint_block(steps)
 
     def _initial(self, log_scales):
         """State and params with (sigma_c, p, sigma_e) multiplied by exp(log_scales)."""
@@ -166,6 +166,19 @@ def held(state, neighbors, params, physics, log_scales):
     return scaled, moved
 
 
+def checkpoint_block(steps: int) -> int:
+    """The reverse mode's block length: about sqrt(steps), and where it costs little
+    memory a divisor of ``steps``.  Steps left over after the last whole block are a
+    second scan of another length, whose body and backward pass XLA compiles again (at
+    N = 24, 150 steps: 42 s to compile the derivative with blocks of 12 and a rest of 6).
+    The memory is the block-boundary carries plus one block's: ceil(steps / b) + b."""
+    plain = max(1, math.isqrt(steps))
+    cost = -(-steps // plain) + plain
+    divisors = [d for d in range(1, plain + 1) if steps % d == 0]
+    best = min((steps // d + d, -d) for d in divisors + [steps // d for d in divisors])
+    return -best[1] if best[0] <= 1.25 * cost else plain
+
+
 def advance_path(state, neighbors, params, physics, skin: float, steps: int,
                  remat: bool = False, trajectory: bool = False, block: int | None = None):
     """``steps`` steps of the production integrator as a differentiable ``lax.scan``, the
@@ -203,7 +216,7 @@ def advance_path(state, neighbors, params, physics, skin: float, steps: int,
     if not remat:
         carry = run(carry, steps)
     else:
-        block = block or max(1, math.isqrt(steps))
+        block = block or checkpoint_block(steps)
         blocks, rest = divmod(steps, block)
         block_fn = jax.checkpoint(lambda cr: run(cr, block))
         carry = lax.scan(lambda cr, _: (block_fn(cr), None), carry, None,

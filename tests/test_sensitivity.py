@@ -59,6 +59,18 @@ def contacts_after(scene, config, steps):
     return set(zip(c["i"].tolist(), c["j"].tolist(), strict=True)), sim
 
 
+def test_checkpoint_blocks_divide_the_horizon_where_that_costs_little_memory():
+    from jaxcompact.sensitivity import checkpoint_block
+
+    for steps in (1, 2, 3, 7, 97, 144, 150, 997, 1000, 4999, 5000, 20000):
+        block, plain = checkpoint_block(steps), math.isqrt(steps)
+        carries = -(-steps // block) + block
+        assert 1 <= block <= steps
+        assert carries <= 1.25 * (-(-steps // plain) + plain), steps
+    assert checkpoint_block(150) == 15 and checkpoint_block(5000) == 100  # no rest left
+    assert checkpoint_block(997) == 31 and checkpoint_block(97) == 9  # primes: sqrt, a rest
+
+
 def test_forward_and_reverse_agree_to_rounding(both_modes):
     fwd, rev = both_modes["forward"], both_modes["reverse"]
     assert fwd.values["void_ratio"] == rev.values["void_ratio"]
