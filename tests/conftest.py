@@ -14,6 +14,9 @@ from jaxcompact.scene import Scene
 SIGMA_E = 1.0e4  # MPa; reduced force f = sigma / SIGMA_E
 
 _XLA_CACHE = None
+_SMALL_PROGRAMS = {"JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+                   "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "-1"}
+_SET: list[str] = []
 
 
 def pytest_configure(config):
@@ -25,6 +28,14 @@ def pytest_configure(config):
     if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
         _XLA_CACHE = tempfile.mkdtemp(prefix="jaxcompact-tests-xla-")
         os.environ["JAX_COMPILATION_CACHE_DIR"] = _XLA_CACHE
+        # Small programs too, as the package's own cache keeps them (system.py): a
+        # subprocess would otherwise compile again the hundred-odd programs of a run's
+        # set-up that take under JAX's default second each.  test_sweep and test_cli_run
+        # took 188 s with this against 247 and 256 s without.
+        for name, value in _SMALL_PROGRAMS.items():
+            if name not in os.environ:
+                os.environ[name] = value
+                _SET.append(name)
 
 
 #: XLA:CPU maps memory for every compiled kernel, and a process may hold at most
@@ -57,7 +68,8 @@ def pytest_runtest_teardown(item, nextitem):
 
 def pytest_unconfigure(config):
     if _XLA_CACHE is not None:
-        os.environ.pop("JAX_COMPILATION_CACHE_DIR", None)
+        for name in ["JAX_COMPILATION_CACHE_DIR", *_SET]:
+            os.environ.pop(name, None)
         shutil.rmtree(_XLA_CACHE, ignore_errors=True)
 
 

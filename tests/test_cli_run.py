@@ -181,7 +181,9 @@ def test_compilation_cache_location_and_switch(tmp_path, monkeypatch):
     code = ("from jaxcompact.simulation import _jax\n"
             "jax = _jax()\n"
             "print(jax.jit(lambda x: 2.0 * x + 1.0)(jax.numpy.arange(3.0)))\n")
-    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    # Without the suite's own cache settings: the package's must make a tiny program land.
+    env = {k: v for k, v in os.environ.items()
+           if k != "JAX_COMPILATION_CACHE_DIR" and not k.startswith("JAX_PERSISTENT_CACHE_")}
     env["XDG_CACHE_HOME"] = str(tmp_path / "xdg")
     subprocess.run([sys.executable, "-c", code], env={**env, CACHE_VARIABLE: "0"},
                    check=True, capture_output=True)
