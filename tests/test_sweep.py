@@ -283,15 +283,19 @@ def test_killed_sweep_resumes_without_loss_or_duplicates(tmp_path, options):
     out = tmp_path / "kill.h5"
     # The default's executor follows the backend: worker processes on a CPU.
     env = dict(os.environ, PYTHONUNBUFFERED="1", JAX_PLATFORMS="cpu")
-    proc = subprocess.Popen(_sweep_cmd(sweep, out, options), stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, env=env)
+    # Its output goes to a file: a pipe nobody reads while the test waits would stall the
+    # sweep once it filled (64 KiB of progress lines, or a chatty log).
+    log = tmp_path / "killed.log"
+    with open(log, "wb") as sink:
+        proc = subprocess.Popen(_sweep_cmd(sweep, out, options), stdout=sink,
+                                stderr=subprocess.STDOUT, env=env)
     try:
         deadline = time.monotonic() + 300
         while _stored(out) < 1 and time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.2)
         assert proc.poll() is None, "the sweep ended before it could be killed"
         seen = _stored(out)
-        assert seen >= 1, "no run was stored within 300 s"
+        assert seen >= 1, "no run was stored within 300 s:\n" + log.read_text()[-2000:]
         workers = _children(proc.pid)
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
