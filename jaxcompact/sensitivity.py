@@ -170,8 +170,9 @@ def checkpoint_block(steps: int) -> int:
     """The reverse mode's block length: about sqrt(steps), and where it costs little
     memory a divisor of ``steps``.  Steps left over after the last whole block are a
     second scan of another length, whose body and backward pass XLA compiles again (at
-    N = 24, 150 steps: 42 s to compile the derivative with blocks of 12 and a rest of 6).
-    The memory is the block-boundary carries plus one block's: ceil(steps / b) + b."""
+    N = 24, 150 steps, the derivative's lowering and compilation took 28-33 s with blocks of
+    12 and a rest of 6, 20-24 s with blocks of 15).  The memory is the block-boundary
+    carries plus one block's: ceil(steps / b) + b."""
     plain = max(1, math.isqrt(steps))
     cost = -(-steps // plain) + plain
     divisors = [d for d in range(1, plain + 1) if steps % d == 0]
