@@ -63,10 +63,18 @@ def test_checkpoint_blocks_divide_the_horizon_where_that_costs_little_memory():
     from jaxcompact.sensitivity import checkpoint_block
 
     for steps in (1, 2, 3, 7, 97, 144, 150, 997, 1000, 4999, 5000, 20000):
+        def carries(b, steps=steps):
+            return -(-steps // b) + b
+
         block, plain = checkpoint_block(steps), math.isqrt(steps)
-        carries = -(-steps // block) + block
-        assert 1 <= block <= steps
-        assert carries <= 1.25 * (-(-steps // plain) + plain), steps
+        # Brute force over every divisor: the cheapest within the bound, else sqrt.
+        cheap = [d for d in range(1, steps + 1)
+                 if steps % d == 0 and carries(d) <= 1.25 * carries(plain)]
+        if cheap:
+            assert steps % block == 0, steps
+            assert carries(block) == min(carries(d) for d in cheap), steps
+        else:
+            assert block == plain, steps
     assert checkpoint_block(150) == 15 and checkpoint_block(5000) == 100  # no rest left
     assert checkpoint_block(997) == 31 and checkpoint_block(97) == 9  # primes: sqrt, a rest
 
