@@ -41,6 +41,22 @@ class TieredList(NamedTuple):
     rest: jnp.ndarray  # (K, W2) their further partners, N = none
 
 
+class PairedList(NamedTuple):
+    """A symmetric contact sub-list whose pairs are evaluated once each, as a flat list
+    of pairs, and handed to both rows' sums in the sub-list's own slot order.
+
+    The law gives the two rows of a pair exact negatives (force and spring) and the same
+    torque and energy, so slot s of row i takes the value of its pair, negated where the
+    pair's first particle is the partner: every sum has the plain sub-list's terms in its
+    order.  The law runs on each pair once, instead of twice and on every padding slot of
+    the sub-list (docs/performance.md, "The paired sub-list")."""
+
+    first: jnp.ndarray  # (P,) the pair's first particle (the lower index), N = none
+    second: jnp.ndarray  # (P,) its second, N = none
+    source: jnp.ndarray  # (W, N) the pair of each sub-list slot, P = none
+    mirrored: jnp.ndarray  # (W, N) the slot's particle is its pair's second
+
+
 class ForceResult(NamedTuple):
     forces: jnp.ndarray  # (N, 3)
     torques: jnp.ndarray  # (N, 3)
@@ -92,19 +108,29 @@ def _per_particle(vec):
     return jnp.stack([slot_sum(c) for c in vec], axis=0).T
 
 
+def _law_slots(gap, normal, v_rel, history, params: ContactParams, *, friction: bool,
+               **options):
+    """The contact law on (slot, N) contacts, per slot: (force, cross(normal, f_t) or
+    None, f_n, new history, energy), the vectors as 3-tuples of (slot, N)."""
+    f_n, f_t, history, energy = contact_law(gap, normal, v_rel, history, params,
+                                            friction=friction, **options)
+    force = scale(normal, -f_n)
+    turn = None
+    if friction:
+        force = add(force, f_t)
+        turn = cross(normal, f_t)
+    return force, turn, f_n, history, energy
+
+
 def _apply_law(gap, normal, v_rel, history, params: ContactParams, *, friction: bool,
                adhesion: bool, damping: bool, gap_rate=None, clamp: bool = False,
                resolved: bool = False, implicit: bool = False, kappa=1.0):
     """The contact law on (slot, N) contacts, summed into per-particle force and torque."""
-    f_n, f_t, history, energy = contact_law(
+    force, turn, f_n, history, energy = _law_slots(
         gap, normal, v_rel, history, params, friction=friction, adhesion=adhesion,
         damping=damping, gap_rate=gap_rate, clamp=clamp, resolved=resolved,
         implicit=implicit, kappa=kappa)
-    force = scale(normal, -f_n)
-    torque = None
-    if friction:
-        force = add(force, f_t)
-        torque = 0.5 * _per_particle(cross(normal, f_t))
+    torque = None if turn is None else 0.5 * _per_particle(turn)
     return _per_particle(force), torque, f_n, history, jnp.sum(energy)
 
 
@@ -169,6 +195,9 @@ def pair_forces(positions, velocities, spins, idx, history, params, physics: Phy
     if isinstance(idx, TieredList):
         force, torque, history, energy = _tiered_rows(
             positions, velocities, spins, predicted, idx, history, law, physics)
+    elif isinstance(idx, PairedList):
+        force, torque, history, energy = _paired_rows(
+            positions, velocities, spins, predicted, idx, history, law, physics)
     else:
         force, torque, history, energy = _pair_rows(
             positions, velocities, spins, predicted, None, idx, history, law, physics)
@@ -200,10 +229,50 @@ def _tiered_rows(positions, velocities, spins, predicted, tiers: TieredList, his
     return force, torque, None if history is None else (main, rest), energy + e_rest
 
 
+def mirror(values, paired: PairedList, negate: bool):
+    """(P,) values of the pairs -> (W, N) of every slot of the sub-list, negated in the
+    mirrored slots where ``negate`` (zero for padding)."""
+    flat = jnp.concatenate([values.reshape(-1), jnp.zeros((1,), values.dtype)])
+    picked = flat[paired.source]
+    return jnp.where(paired.mirrored, -picked, picked) if negate else picked
+
+
+def _paired_rows(positions, velocities, spins, predicted, paired: PairedList, history, law,
+                 physics: Physics):
+    """:func:`_pair_rows` on a :class:`PairedList`: the law once per pair, its results
+    mirrored onto every slot of the sub-list and summed in its order, as the plain
+    sub-list sums them; ``history`` (3, 1, P) are the pairs' springs."""
+    n = positions.shape[0]
+
+    def law_once(history):
+        at = jnp.minimum(paired.first, n - 1)  # padding pairs add zeros
+        # Gathered component-first (the law's layout): rows of (N, 3) gathered and
+        # transposed cost more than the law's own gathers of partner data.
+        own = tuple(None if x is None else x.T[:, at].T
+                    for x in (positions, velocities, spins, predicted))
+        return _pair_rows(positions, velocities, spins, predicted, own,
+                          paired.second[:, None], history, law, physics, per_slot=True)
+
+    def no_pairs(history):
+        return jax.tree_util.tree_map(jnp.zeros_like, jax.eval_shape(law_once, history))
+
+    # In a branch of its own, so that XLA cannot fuse the law into the gathers below,
+    # which read each pair's values twice or more: fused, it evaluated the law again for
+    # every slot (1.6x the plain sub-list's step at N = 500).  The branch always runs.
+    force, turn, history, energy = jax.lax.cond(paired.first[0] <= n, law_once, no_pairs,
+                                                history)
+    force = _per_particle(tuple(mirror(c, paired, True) for c in force))
+    torque = None
+    if turn is not None:  # a mirrored contact turns its particle the same way
+        torque = 0.5 * _per_particle(tuple(mirror(c, paired, False) for c in turn))
+    return force, torque, history, jnp.sum(mirror(energy, paired, False))
+
+
 def _pair_rows(positions, velocities, spins, predicted, own, idx, history, law,
-               physics: Physics):
+               physics: Physics, per_slot: bool = False):
     """The pair law on the rows of ``idx``; ``own`` = (positions, velocities, spins,
-    predicted) of those rows' particles, or None when the rows are the whole list."""
+    predicted) of those rows' particles, or None when the rows are the whole list.
+    ``per_slot``: :func:`_law_slots`'s per-slot results instead of the rows' sums."""
     x_own, v_own, w_own, p_own = (None,) * 4 if own is None else own
     gap, normal, partner, _ = pair_geometry(positions, idx, x_own)
     if physics.pair_float32:
@@ -215,7 +284,8 @@ def _pair_rows(positions, velocities, spins, predicted, own, idx, history, law,
         v_cols = (predicted if p_own is None else p_own).T
         v_partner = _gather(predicted.T, partner)
         gap_rate = -dot(tuple(v_cols[k][None, :] - v_partner[k] for k in range(3)), normal)
-    force, torque, _, history, energy = _apply_law(
+    law_fn = _law_slots if per_slot else _apply_law
+    force, torque, _, history, energy = law_fn(
         gap, normal, v_rel, history, law, friction=physics.friction,
         adhesion=physics.adhesion, damping=physics.damping, gap_rate=gap_rate,
         clamp=physics.clamp, resolved=physics.resolved, implicit=physics.implicit_damping,

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from .contact import Physics
-from .forces import TieredList, pair_geometry, total_forces
+from .forces import PairedList, TieredList, mirror, pair_geometry, total_forces
 from .neighbors import remap_history
 from .state import Params, State
 from .walls import near_wall_slots, pressure_forces
@@ -254,6 +254,63 @@ def join_tiers(springs, listed, n: int):
     return full.at[:, main.shape[1]:, listed].set(rest, mode="drop")
 
 
+#: The paired sub-list (forces.PairedList): room for this many pairs per particle.  Within
+#: the 0.05 d margin an N = 500 compaction's rows hold 4.8-5.0 partners on average (2.4-2.5
+#: pairs per particle) and the fullest 9 (docs/performance.md, "The paired sub-list"); a
+#: period with more pairs steps on the plain sub-list.
+PAIR_CAPACITY = 3.0
+#: The paired sub-list from this N on, and below the tiers' (measured at N = 500-5000).
+PAIR_MIN_N = 500
+
+
+def pair_capacity(n: int) -> int:
+    """Pairs of the paired sub-list for N particles (static)."""
+    return max(1, math.ceil(PAIR_CAPACITY * n))
+
+
+def pair_count(idx, keep):
+    """The pairs among the kept slots of the Dense list ``idx`` (each sits in two rows)."""
+    rows = jnp.arange(idx.shape[0], dtype=idx.dtype)[None, :]
+    return jnp.sum(keep & (rows < idx.T))
+
+
+def split_pairs(sub, springs, capacity: int):
+    """The symmetric sub-list ``sub`` (N, W) and its springs (3, W, N) as a
+    :class:`~jaxcompact.forces.PairedList` of ``capacity`` pairs, the pairs' springs
+    (3, 1, P), and the number of pairs (the list is complete when it is at most
+    ``capacity``)."""
+    n, w = sub.shape
+    rows = jnp.arange(n, dtype=sub.dtype)[:, None]
+    valid = sub < n
+    owned = valid & (rows < sub)  # (N, W): the pair's first particle is this row
+    rank = jnp.cumsum(owned.reshape(-1), dtype=jnp.int32) - 1
+    count = rank[-1] + 1
+    flat = jnp.nonzero(owned.reshape(-1), size=capacity, fill_value=n * w)[0]
+    real = flat < n * w
+    first = jnp.where(real, flat // w, n).astype(sub.dtype)
+    slot = jnp.minimum(flat % w, w - 1)
+    second = jnp.where(real, sub[jnp.minimum(first, n - 1), slot], n).astype(sub.dtype)
+    # A mirrored slot's pair sits in its partner's row, at the slot that row gave it.
+    other = jnp.where(valid, sub, 0)
+    back = jnp.argmax(sub[other] == rows[:, :, None], axis=-1)  # (N, W)
+    rank = rank.reshape(n, w)
+    source = jnp.where(owned, rank, jnp.where(valid, rank[other, back], capacity))
+    source = jnp.where(source < capacity, source, capacity)
+    paired = PairedList(first, second, source.T.astype(jnp.int32), (valid & ~owned).T)
+    if springs is None:
+        return paired, None, count
+    picked = springs[:, slot, jnp.minimum(first, n - 1)]  # (3, P)
+    return paired, jnp.where(real[None], picked, 0.0)[:, None, :].astype(springs.dtype), count
+
+
+def join_pairs(springs, paired):
+    """The pairs' springs (3, 1, P) back to every slot of the sub-list (3, W, N): a
+    mirrored slot's spring is its pair's, negated (as the plain sub-list's law leaves it)."""
+    if springs is None:
+        return None
+    return jnp.stack([mirror(c, paired, True) for c in springs])
+
+
 #: The wider sub-lists only from this N on: at N = 60 one made a chunk 1.43x as long to
 #: compile (10.2 s against 7.2, medians of three, no cache), at N = 500 1.09x (6.8 s against
 #: 6.3), and small runs are short, so there the compilation is the larger part.
@@ -346,14 +403,15 @@ def springs_to_list(history, inv):
 @functools.cache
 def make_advance(physics: Physics, skin: float, margin: float = CONTACT_MARGIN,
                  width: int | None = None, use_tiers: bool = True,
-                 wider: tuple[int, ...] | None = None):
+                 wider: tuple[int, ...] | None = None, use_pairs: bool = True):
     """:func:`advance_program`, compiled (:func:`compile_loop`)."""
-    return compile_loop(advance_program(physics, skin, margin, width, use_tiers, wider))
+    return compile_loop(advance_program(physics, skin, margin, width, use_tiers, wider,
+                                        use_pairs))
 
 
 def advance_program(physics: Physics, skin: float, margin: float = CONTACT_MARGIN,
                     width: int | None = None, use_tiers: bool = True,
-                    wider: tuple[int, ...] | None = None):
+                    wider: tuple[int, ...] | None = None, use_pairs: bool = True):
     """``advance(state, neighbors, params, n_steps) -> (state, neighbors, info)``, to be
     compiled on its own (:func:`make_advance`) or inside a larger program.
 
@@ -380,6 +438,12 @@ def advance_program(physics: Physics, skin: float, margin: float = CONTACT_MARGI
     (:class:`~jaxcompact.forces.TieredList`; ``use_tiers``): the same pairs, each row's sum
     its first slots' chain plus its further slots' chain, so equal to the plain sub-list's
     to rounding.
+
+    Below the tiers' N, from :data:`PAIR_MIN_N` on (``use_pairs``), a period whose pairs
+    within the margin fit :func:`pair_capacity` steps on the paired sub-list
+    (:class:`~jaxcompact.forces.PairedList`): the law once per pair instead of once per
+    slot of each of its two rows, every slot's value its pair's, summed in the plain
+    sub-list's order, so equal to it to rounding.
     """
     half_skin = 0.5 * skin
     fixed_width = width
@@ -398,6 +462,12 @@ def advance_program(physics: Physics, skin: float, margin: float = CONTACT_MARGI
             spares = wider_widths(width, neighbors.idx.shape[1]) if n >= WIDER_MIN_N else ()
         else:
             spares = tuple(sorted(w for w in wider if width < w < neighbors.idx.shape[1]))
+
+        pairs = None
+        if (use_pairs and fixed_width is None and use_sublist and not tiered
+                and n >= PAIR_MIN_N):
+            pairs = pair_capacity(n)
+            pair_slots = max((width, *spares))  # the widest sub-list: its slots cost little
 
         def running(s):
             return (s.step < limit) & ~converged(s, params) & ~blown_up(s)
@@ -441,6 +511,15 @@ def advance_program(physics: Physics, skin: float, margin: float = CONTACT_MARGI
                     springs = join_tiers(t.history, tiers.rows, n)
                     return t._replace(history=springs_to_list(springs, inv))
 
+                def with_pairs(s):
+                    sel, inv, sub, _ = pack_sublist(nbrs.idx, keep, place, pair_slots)
+                    paired, springs, _ = split_pairs(sub, springs_to_sublist(s.history, sel),
+                                                     pairs)
+                    t = s._replace(history=springs)
+                    t = lax.while_loop(sub_cond, lambda t: step(t, paired, params, physics), t)
+                    return t._replace(history=springs_to_list(join_pairs(t.history, paired),
+                                                              inv))
+
                 branches = [lambda s: on_full_list(s, nbrs), with_sublist(width)]
                 choice = jnp.where(over, 0, 1)
                 full = over
@@ -452,6 +531,12 @@ def advance_program(physics: Physics, skin: float, margin: float = CONTACT_MARGI
                     branches.append(with_sublist(w))
                     fits = ~drifts & (widest <= w)
                     choice = jnp.where(over & fits, len(branches) - 1, choice)
+                    full = full & ~fits
+                if pairs is not None:  # unless the state holds more pairs than it has room
+                    branches.append(with_pairs)
+                    fits = (~drifts & (widest <= pair_slots)
+                            & (pair_count(nbrs.idx, keep) <= pairs))
+                    choice = jnp.where(fits, len(branches) - 1, choice)
                     full = full & ~fits
                 s = lax.switch(choice, branches, s)
                 return s, refreshes + 1, fallbacks + full.astype(jnp.int32)

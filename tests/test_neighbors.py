@@ -366,3 +366,47 @@ def test_tiered_sublist_steps_equal_the_plain_sublists(monkeypatch):
     assert np.allclose(integrate.join_tiers(two.history, tiers.rows, n), one.history,
                        rtol=0, atol=1e-15)
     assert np.isclose(float(two.elastic), float(one.elastic), rtol=1e-13)
+
+
+def test_paired_sublist_steps_equal_the_plain_sublists(monkeypatch):
+    """Every sub-list period on the paired sub-list (each pair evaluated once) against the
+    plain sub-list: the same terms summed in the same order, so the same chunk to
+    rounding (the law's products may be rounded apart from the sums); and one force
+    evaluation on the pairs, mirrored into every slot, equals the plain sub-list's."""
+    import jaxcompact.integrate as integrate
+
+    base = squeezed_gas(skin=0.3, capacity_multiplier=3.0)
+    base.advance_steps(1000)
+    steps = jnp.asarray(1500)
+    plain = make_advance.__wrapped__(base.physics, base.skin, use_pairs=False)(
+        base.state, base.neighbors, base.params, steps)[0]
+    monkeypatch.setattr(integrate, "PAIR_MIN_N", 0)
+    state, _, info = make_advance.__wrapped__(base.physics, base.skin)(
+        base.state, base.neighbors, base.params, steps)
+    assert int(info.refreshes) > 20 and int(info.fallbacks) == 0
+    assert int(state.step) == int(plain.step)
+    for key in ("positions", "spins", "history", "walls"):
+        assert np.allclose(getattr(state, key), getattr(plain, key), rtol=0, atol=1e-10), key
+
+    s, n = base.state, base.scene.n_particles
+    width = contact_width(base.neighbors.idx.shape[1])
+    sel, _, sub, over = contact_sublist(s.positions, base.neighbors.idx,
+                                        integrate.CONTACT_MARGIN, width)
+    assert not bool(over)
+    springs = springs_to_sublist(s.history, sel)
+    capacity = integrate.pair_capacity(n)
+    paired, split, count = integrate.split_pairs(sub, springs, capacity)
+    # Real contacts on both sides of the pairs, and room for them all.
+    assert int(jnp.sum(paired.mirrored)) == int(count) > 10 and int(count) <= capacity
+    assert int(count) * 2 == int(jnp.sum(sub < n))
+    assert np.array_equal(np.asarray(integrate.join_pairs(split, paired)),
+                          np.asarray(springs))
+    one = compute_forces(s._replace(history=springs), sub, base.params, base.physics)
+    two = compute_forces(s._replace(history=split), paired, base.params, base.physics)
+    # The law is compiled in one piece here (its branch) and op by op for the plain list.
+    assert np.allclose(two.forces, one.forces, rtol=0, atol=1e-13)
+    assert np.allclose(two.torques, one.torques, rtol=0, atol=1e-13)
+    assert np.allclose(integrate.join_pairs(two.history, paired), one.history,
+                       rtol=0, atol=1e-15)
+    assert np.isclose(float(two.elastic), float(one.elastic), rtol=1e-13)
+
