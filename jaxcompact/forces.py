@@ -258,7 +258,7 @@ def _paired_rows(positions, velocities, spins, predicted, paired: PairedList, hi
 
     # In a branch of its own, so that XLA cannot fuse the law into the gathers below,
     # which read each pair's values twice or more: fused, it evaluated the law again for
-    # every slot (1.6x the plain sub-list's step at N = 500).  The branch always runs.
+    # every slot (1.6-1.8x the plain sub-list's step at N = 500).  The branch always runs.
     force, turn, history, energy = jax.lax.cond(paired.first[0] <= n, law_once, no_pairs,
                                                 history)
     force = _per_particle(tuple(mirror(c, paired, True) for c in force))

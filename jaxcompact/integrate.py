@@ -255,11 +255,14 @@ def join_tiers(springs, listed, n: int):
 
 
 #: The paired sub-list (forces.PairedList): room for this many pairs per particle.  Within
-#: the 0.05 d margin an N = 500 compaction's rows hold 4.8-5.0 partners on average (2.4-2.5
-#: pairs per particle) and the fullest 9 (docs/performance.md, "The paired sub-list"); a
-#: period with more pairs steps on the plain sub-list.
+#: the 0.05 d margin the N = 500 grid's states measured hold 2.4-2.8 pairs per particle,
+#: and every pair of room costs a step, filled or not (room for 3.5 took 0.86-0.94 of the
+#: plain step where 3 took 0.69-0.83; docs/performance.md, "The paired sub-list").  A
+#: period with more pairs steps on the plain sub-lists.
 PAIR_CAPACITY = 3.0
-#: The paired sub-list from this N on, and below the tiers' (measured at N = 500-5000).
+#: The paired sub-list from this N on (as the wider sub-lists), and below the tiers' N: at
+#: N = 17 657 it beat the tiers only with room for 2.5 pairs per particle, the state's 2.32
+#: and almost no headroom.
 PAIR_MIN_N = 500
 
 
