@@ -136,6 +136,7 @@ def contact_law(
     resolved: bool = False,
     implicit: bool = False,
     kappa=1.0,
+    store=None,
 ):
     """Forces of a batch of contacts.
 
@@ -159,6 +160,10 @@ def contact_law(
         (``damping_velocity = "implicit"``; needs ``gap_rate``, see
         :func:`timed_contact_law`).
       kappa: 1/m_i + 1/m_j of the contact's two bodies (``implicit`` only).
+      store: called on the tangential spring's elongation before the Coulomb limit and
+        its shrink factor, returns them (None: nothing is called); the paired sub-list
+        stores them there (``forces._paired_rows``), so that XLA does not evaluate the
+        spring again in each of the law's outputs.
 
     Returns:
       f_n (...): normal force, positive = repulsive (0 out of contact);
@@ -173,7 +178,8 @@ def contact_law(
         return timed_contact_law(gap, normal, v_rel, history, params, friction=friction,
                                  adhesion=adhesion, damping=damping, gap_rate=gap_rate,
                                  clamp=clamp, resolved=resolved,
-                                 implicit=implicit and gap_rate is not None, kappa=kappa)
+                                 implicit=implicit and gap_rate is not None, kappa=kappa,
+                                 store=store)
     touching = gap < 0
     f_elastic = jnp.where(touching, -gap, 0.0)
     f_n = f_elastic
@@ -189,12 +195,13 @@ def contact_law(
     energy = 0.5 * f_elastic**2
     if not friction:
         return f_n, None, None, energy
-    f_t, xi, spring_energy = _spring(normal, v_rel, history, params, touching, f_elastic)
+    f_t, xi, spring_energy = _spring(normal, v_rel, history, params, touching, f_elastic,
+                                     store=store)
     return f_n, f_t, xi, energy + spring_energy
 
 
 def _spring(normal, v_rel, history, params: ContactParams, touching, f_elastic,
-            increment=None):
+            increment=None, store=None):
     """The tangential spring: (f_t, new elongation, its energy).  ``increment`` scales
     this step's elongation increment (the part of the step in contact); None: 1."""
     # Bring the old spring into the new tangent plane, keeping its length, as the
@@ -211,6 +218,8 @@ def _spring(normal, v_rel, history, params: ContactParams, touching, f_elastic,
     sliding = params.kt**2 * xi_sq > limit**2
     shrink = jnp.where(touching,
                        jnp.where(sliding, limit * safe_rsqrt(params.kt**2 * xi_sq), 1.0), 0.0)
+    if store is not None:
+        xi, shrink = store((xi, shrink))
     xi = scale(xi, shrink)
     return jnp.stack(scale(xi, -params.kt)), jnp.stack(xi), 0.5 * params.kt * dot(xi, xi)
 
@@ -238,7 +247,7 @@ def in_contact(gap, rate, dt, resolved: bool):
 
 def timed_contact_law(gap, normal, v_rel, history, params: ContactParams, *, friction: bool,
                       adhesion: bool, damping: bool, gap_rate, clamp: bool, resolved: bool,
-                      implicit: bool, kappa):
+                      implicit: bool, kappa, store=None):
     """:func:`contact_law` with the contact's timing resolved inside the step and/or the
     damping at the contact's own implicit end-of-step rate (same arguments and returns).
 
@@ -288,5 +297,5 @@ def timed_contact_law(gap, normal, v_rel, history, params: ContactParams, *, fri
         onset = touching & (g_prev > 0)
         increment = jnp.where(onset, gap / jnp.where(onset, gap - g_prev, 1.0), 1.0)
     f_t, xi, spring_energy = _spring(normal, v_rel, history, params, touching, f_elastic,
-                                     increment)
+                                     increment, store)
     return f_n, f_t, xi, energy + spring_energy

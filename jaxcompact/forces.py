@@ -243,24 +243,35 @@ def _paired_rows(positions, velocities, spins, predicted, paired: PairedList, hi
     mirrored onto every slot of the sub-list and summed in its order, as the plain
     sub-list sums them; ``history`` (3, 1, P) are the pairs' springs."""
     n = positions.shape[0]
+    always = paired.first[0] <= n
 
-    def law_once(history):
+    def nothing(operands, fn):
+        return jax.tree_util.tree_map(jnp.zeros_like, jax.eval_shape(fn, operands))
+
+    def stored(values):
+        return jax.lax.cond(always, lambda v: v, lambda v: nothing(v, lambda u: u), values)
+
+    def contacts(_):
         at = jnp.minimum(paired.first, n - 1)  # padding pairs add zeros
         # Gathered component-first (the law's layout): rows of (N, 3) gathered and
         # transposed cost more than the law's own gathers of partner data.
         own = tuple(None if x is None else x.T[:, at].T
                     for x in (positions, velocities, spins, predicted))
-        return _pair_rows(positions, velocities, spins, predicted, own,
-                          paired.second[:, None], history, law, physics, per_slot=True)
+        return _pair_contacts(positions, velocities, spins, predicted, own,
+                              paired.second[:, None], physics, store=stored)
 
-    def no_pairs(history):
-        return jax.tree_util.tree_map(jnp.zeros_like, jax.eval_shape(law_once, history))
+    def law_once(operands):
+        return _pair_law(*operands, law, physics, per_slot=True, store=stored)
 
-    # In a branch of its own, so that XLA cannot fuse the law into the gathers below,
-    # which read each pair's values twice or more: fused, it evaluated the law again for
-    # every slot (1.6-1.8x the plain sub-list's step at N = 500).  The branch always runs.
-    force, turn, history, energy = jax.lax.cond(paired.first[0] <= n, law_once, no_pairs,
-                                                history)
+    # Each stage in a branch of its own (``stored``: the contacts' gap and normal, the
+    # spring before its shrink), so that its results are stored once.  Fused into their
+    # consumers, XLA evaluated the law again for every slot of the gathers below (1.6-1.8x
+    # the plain sub-list's step at N = 500), and the geometry and the spring again in
+    # each of their consumers (0.79 of the plain step with room for 3 pairs per particle,
+    # against 0.48 staged; docs/performance.md).  The branches always run.
+    operands = jax.lax.cond(always, contacts, lambda o: nothing(o, contacts), None)
+    force, turn, history, energy = jax.lax.cond(
+        always, law_once, lambda o: nothing(o, law_once), (*operands, history))
     force = _per_particle(tuple(mirror(c, paired, True) for c in force))
     torque = None
     if turn is not None:  # a mirrored contact turns its particle the same way
@@ -273,8 +284,19 @@ def _pair_rows(positions, velocities, spins, predicted, own, idx, history, law,
     """The pair law on the rows of ``idx``; ``own`` = (positions, velocities, spins,
     predicted) of those rows' particles, or None when the rows are the whole list.
     ``per_slot``: :func:`_law_slots`'s per-slot results instead of the rows' sums."""
+    contacts = _pair_contacts(positions, velocities, spins, predicted, own, idx, physics)
+    return _pair_law(*contacts, history, law, physics, per_slot)
+
+
+def _pair_contacts(positions, velocities, spins, predicted, own, idx, physics: Physics,
+                   store=None):
+    """(gap, normal, relative velocity, gap rate or None) of the slots of ``idx``;
+    ``store``, if given, is called on (gap, normal) and returns them (see
+    :func:`_paired_rows`)."""
     x_own, v_own, w_own, p_own = (None,) * 4 if own is None else own
     gap, normal, partner, _ = pair_geometry(positions, idx, x_own)
+    if store is not None:
+        gap, normal = store((gap, normal))
     if physics.pair_float32:
         gap, normal = gap.astype(jnp.float32), tuple(c.astype(jnp.float32) for c in normal)
     v_rel = _pair_relative_velocity(velocities, spins, partner, normal, physics.friction,
@@ -284,12 +306,20 @@ def _pair_rows(positions, velocities, spins, predicted, own, idx, history, law,
         v_cols = (predicted if p_own is None else p_own).T
         v_partner = _gather(predicted.T, partner)
         gap_rate = -dot(tuple(v_cols[k][None, :] - v_partner[k] for k in range(3)), normal)
+    return gap, normal, v_rel, gap_rate
+
+
+def _pair_law(gap, normal, v_rel, gap_rate, history, law, physics: Physics,
+              per_slot: bool = False, store=None):
+    """The law on contacts from :func:`_pair_contacts`: summed per row, or per slot;
+    ``store`` as :func:`~jaxcompact.contact.contact_law`'s."""
     law_fn = _law_slots if per_slot else _apply_law
+    options = {} if store is None else {"store": store}
     force, torque, _, history, energy = law_fn(
         gap, normal, v_rel, history, law, friction=physics.friction,
         adhesion=physics.adhesion, damping=physics.damping, gap_rate=gap_rate,
         clamp=physics.clamp, resolved=physics.resolved, implicit=physics.implicit_damping,
-        kappa=2.0)  # two unit masses
+        kappa=2.0, **options)  # two unit masses
     return force, torque, history, energy
 
 

@@ -255,11 +255,11 @@ def join_tiers(springs, listed, n: int):
 
 
 #: The paired sub-list (forces.PairedList): room for this many pairs per particle.  Within
-#: the 0.05 d margin the N = 500 grid's states measured hold 2.4-2.8 pairs per particle,
-#: and every pair of room costs a step, filled or not (room for 3.5 took 0.86-0.94 of the
-#: plain step where 3 took 0.69-0.83; docs/performance.md, "The paired sub-list").  A
+#: the 0.05 d margin the N = 500 grid's states measured hold 2.4-2.9 pairs per particle,
+#: 3.3 at its most cohesive point (sigma_c = 400), and each pair of room costs a step about
+#: 1.5 % whether it holds a pair or not (docs/performance.md, "The paired sub-list").  A
 #: period with more pairs steps on the plain sub-lists.
-PAIR_CAPACITY = 3.0
+PAIR_CAPACITY = 3.5
 #: The paired sub-list from this N on (as the wider sub-lists), and below the tiers' N: at
 #: N = 17 657 it beat the tiers only with room for 2.5 pairs per particle, the state's 2.32
 #: and almost no headroom.
