@@ -12,10 +12,10 @@ narrowest of the package's widths that its fullest row fits) is stepped ``--step
 times in one compiled loop as it is, on the tiers where N is large enough for them, and
 as a paired sub-list (``forces.PairedList``: each pair evaluated once, from the widest
 sub-list, with room for each of ``--capacities`` pairs per particle that holds the
-state's pairs).  The variants are timed interleaved, as medians over ``--repeats``, and
-each end is compared with the plain sub-list's: the same terms summed in the same order,
-so they differ by rounding only (XLA may fuse a product into a sum in one program and not
-in the other).
+state's pairs), and the paired list's build, which a period adds, is timed too.  The
+variants are timed interleaved, as medians over ``--repeats``, and each end is compared
+with the plain sub-list's: the same terms summed in the same order, so they differ by
+rounding only (XLA may fuse a product into a sum in one program and not in the other).
 Run it on a quiet machine, one pinned single-threaded process:
     XLA_FLAGS="--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1" \\
         taskset -c 0 python benchmarks/paired_list.py
@@ -108,6 +108,17 @@ def main() -> None:
             paired, springs, _ = integrate.split_pairs(wide, wide_springs, room)
             variants[f"paired, {factor} pairs per particle"] = (
                 state._replace(history=springs), paired, paired)
+        # What a period adds before its steps: the pairs and their springs from the list.
+        build = jax.jit(integrate.split_pairs, static_argnums=2)
+        room = math.ceil(args.capacities[-1] * n)
+        jax.block_until_ready(build(wide, wide_springs, room))
+        spent = []
+        for _ in range(args.repeats):
+            started = time.perf_counter()
+            jax.block_until_ready(build(wide, wide_springs, room))
+            spent.append(time.perf_counter() - started)
+        print(f"building the paired list (room for {args.capacities[-1]} pairs per particle, "
+              f"once a period): {1e6 * sorted(spent)[args.repeats // 2]:.0f} us")
         fns, ends = {}, {}
         for name, (s, lst, _) in variants.items():
             loop = jax.jit(lambda s, i: lax.fori_loop(

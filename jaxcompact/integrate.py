@@ -261,8 +261,8 @@ def join_tiers(springs, listed, n: int):
 #: period with more pairs steps on the plain sub-lists.
 PAIR_CAPACITY = 3.5
 #: The paired sub-list from this N on (as the wider sub-lists), and below the tiers' N: at
-#: N = 17 657 it beat the tiers only with room for 2.5 pairs per particle, the state's 2.32
-#: and almost no headroom.
+#: N = 17 657 its step took 0.76-0.82 of the tiers', but a period there lasts about 29
+#: steps and building the pairs costs about three, and two whole runs showed no gain.
 PAIR_MIN_N = 500
 
 
