@@ -31,8 +31,8 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-from jax import lax
 from large_n_breakdown import soft_point
+from tiered_list import step_loops
 
 from jaxcompact import integrate
 from jaxcompact.scene import Scene
@@ -119,26 +119,15 @@ def main() -> None:
             spent.append(time.perf_counter() - started)
         print(f"building the paired list (room for {args.capacities[-1]} pairs per particle, "
               f"once a period): {1e6 * sorted(spent)[args.repeats // 2]:.0f} us")
-        fns, ends = {}, {}
-        for name, (s, lst, _) in variants.items():
-            loop = jax.jit(lambda s, i: lax.fori_loop(
-                0, args.steps, lambda _, t: integrate.step(t, i, c.params, c.physics), s))
-            fns[name] = loop.lower(s, lst).compile()
-            ends[name] = fns[name](s, lst)
-        times = {name: [] for name in fns}
-        for _ in range(args.repeats):
-            for name, fn in fns.items():
-                s, lst, _ = variants[name]
-                started = time.perf_counter()
-                jax.block_until_ready(fn(s, lst))
-                times[name].append((time.perf_counter() - started) / args.steps)
-        first = next(iter(fns))
-        base = sorted(times[first])[args.repeats // 2]
+        ends, times = step_loops({name: v[:2] for name, v in variants.items()}, c,
+                                 args.steps, args.repeats)
+        first = next(iter(ends))
+        base = times[first]
         print("| variant | us per step | against the plain sub-list | "
               "max position difference | same springs' sign |")
         print("|---|---:|---:|---:|---|")
-        for name in fns:
-            per_step = sorted(times[name])[args.repeats // 2]
+        for name in ends:
+            per_step = times[name]
             end, ref = ends[name], ends[first]
             paired = variants[name][2]
             if paired is not None:

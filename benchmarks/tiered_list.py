@@ -30,6 +30,25 @@ from jaxcompact import integrate
 from jaxcompact.forces import TieredList
 
 
+def step_loops(variants: dict, c, steps: int, repeats: int) -> tuple[dict, dict]:
+    """Each variant's ``(state, list)`` stepped ``steps`` times in one compiled loop of
+    the compaction ``c``'s step: the ends, and the medians over ``repeats`` of the seconds
+    per step, timed interleaved."""
+    fns, ends = {}, {}
+    for name, (s, idx) in variants.items():
+        loop = jax.jit(lambda s, i: lax.fori_loop(
+            0, steps, lambda _, t: integrate.step(t, i, c.params, c.physics), s))
+        fns[name] = loop.lower(s, idx).compile()
+        ends[name] = fns[name](s, idx)
+    times = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            started = time.perf_counter()
+            jax.block_until_ready(fn(*variants[name]))
+            times[name].append((time.perf_counter() - started) / steps)
+    return ends, {name: sorted(t)[repeats // 2] for name, t in times.items()}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, default=17657)
@@ -61,26 +80,14 @@ def main() -> None:
         assert isinstance(tiers, TieredList)
         variants[f"tiers, {w1} + {sub.shape[1] - w1} x {rows} rows"] = (
             state._replace(history=springs), tiers)
-    fns, ends = {}, {}
-    for name, (s, idx) in variants.items():
-        loop = jax.jit(lambda s, i: lax.fori_loop(
-            0, args.steps, lambda _, t: integrate.step(t, i, c.params, c.physics), s))
-        fns[name] = loop.lower(s, idx).compile()
-        ends[name] = fns[name](s, idx)
-    times = {name: [] for name in fns}
-    for _ in range(args.repeats):
-        for name, fn in fns.items():
-            s, idx = variants[name]
-            started = time.perf_counter()
-            jax.block_until_ready(fn(s, idx))
-            times[name].append((time.perf_counter() - started) / args.steps)
-    first = next(iter(fns))
-    base = sorted(times[first])[args.repeats // 2]
+    ends, times = step_loops(variants, c, args.steps, args.repeats)
+    first = next(iter(ends))
+    base = times[first]
     print("| variant | ms per step | against the first | M particle-steps/s | "
           "max position difference |")
     print("|---|---:|---:|---:|---:|")
-    for name in fns:
-        t = sorted(times[name])[args.repeats // 2]
+    for name in ends:
+        t = times[name]
         dx = float(jnp.max(jnp.abs(ends[name].positions - ends[first].positions)))
         print(f"| {name} | {1e3 * t:.3f} | {t / base:.3f} | {n / t / 1e6:.2f} | {dx:.1e} |")
 

@@ -326,6 +326,37 @@ def test_cell_sorted_build_reports_overflow_of_its_capacities():
     assert not bool(nbrs.update(x).did_buffer_overflow)
 
 
+def chunk_equals_the_plain_sublists(base, monkeypatch, switch: str, patches: dict):
+    """1500 steps of ``base`` with the variant on (the integrate settings ``patches``) and
+    off (make_advance's ``switch`` False) end within rounding of each other, with every
+    sub-list period served by a sub-list."""
+    import jaxcompact.integrate as integrate
+
+    steps = jnp.asarray(1500)
+    plain = make_advance.__wrapped__(base.physics, base.skin, **{switch: False})(
+        base.state, base.neighbors, base.params, steps)[0]
+    for name, value in patches.items():
+        monkeypatch.setattr(integrate, name, value)
+    state, _, info = make_advance.__wrapped__(base.physics, base.skin)(
+        base.state, base.neighbors, base.params, steps)
+    assert int(info.refreshes) > 20 and int(info.fallbacks) == 0
+    assert int(state.step) == int(plain.step)
+    for key in ("positions", "spins", "history", "walls"):
+        assert np.allclose(getattr(state, key), getattr(plain, key), rtol=0, atol=1e-10), key
+
+
+def margin_sublist(base):
+    """The state, N, contact sub-list and its springs of ``base`` as a chunk builds them."""
+    import jaxcompact.integrate as integrate
+
+    s, n = base.state, base.scene.n_particles
+    width = contact_width(base.neighbors.idx.shape[1])
+    sel, _, sub, over = contact_sublist(s.positions, base.neighbors.idx,
+                                        integrate.CONTACT_MARGIN, width)
+    assert not bool(over)
+    return s, n, sub, springs_to_sublist(s.history, sel)
+
+
 def test_tiered_sublist_steps_equal_the_plain_sublists(monkeypatch):
     """Every sub-list period on two tiers (2 main slots, every row allowed further ones)
     against the plain sub-list: the same pairs summed in another order, so the same chunk
@@ -336,24 +367,9 @@ def test_tiered_sublist_steps_equal_the_plain_sublists(monkeypatch):
 
     base = squeezed_gas(skin=0.3, capacity_multiplier=3.0)
     base.advance_steps(1000)
-    steps = jnp.asarray(1500)
-    plain = make_advance.__wrapped__(base.physics, base.skin, use_tiers=False)(
-        base.state, base.neighbors, base.params, steps)[0]
-    monkeypatch.setattr(integrate, "TIER_WIDTH", 2)
-    monkeypatch.setattr(integrate, "TIER_ROWS", 1.0)
-    monkeypatch.setattr(integrate, "TIER_MIN_N", 0)
-    state, _, info = make_advance.__wrapped__(base.physics, base.skin)(
-        base.state, base.neighbors, base.params, steps)
-    assert int(info.refreshes) > 20 and int(info.fallbacks) == 0
-    for key in ("positions", "spins", "history", "walls"):
-        assert np.allclose(getattr(state, key), getattr(plain, key), rtol=0, atol=1e-10), key
-
-    s, n = base.state, base.scene.n_particles
-    width = contact_width(base.neighbors.idx.shape[1])
-    sel, _, sub, over = contact_sublist(s.positions, base.neighbors.idx,
-                                        integrate.CONTACT_MARGIN, width)
-    assert not bool(over)
-    springs = springs_to_sublist(s.history, sel)
+    chunk_equals_the_plain_sublists(base, monkeypatch, "use_tiers",
+                                    {"TIER_WIDTH": 2, "TIER_ROWS": 1.0, "TIER_MIN_N": 0})
+    s, n, sub, springs = margin_sublist(base)
     count = jnp.sum(sub < n, axis=1)
     tiers, split = integrate.split_tiers(sub, springs, count, 2, n)
     assert isinstance(tiers, TieredList) and int(jnp.sum(tiers.rest < n)) > 10
@@ -377,23 +393,8 @@ def test_paired_sublist_steps_equal_the_plain_sublists(monkeypatch):
 
     base = squeezed_gas(skin=0.3, capacity_multiplier=3.0)
     base.advance_steps(1000)
-    steps = jnp.asarray(1500)
-    plain = make_advance.__wrapped__(base.physics, base.skin, use_pairs=False)(
-        base.state, base.neighbors, base.params, steps)[0]
-    monkeypatch.setattr(integrate, "PAIR_MIN_N", 0)
-    state, _, info = make_advance.__wrapped__(base.physics, base.skin)(
-        base.state, base.neighbors, base.params, steps)
-    assert int(info.refreshes) > 20 and int(info.fallbacks) == 0
-    assert int(state.step) == int(plain.step)
-    for key in ("positions", "spins", "history", "walls"):
-        assert np.allclose(getattr(state, key), getattr(plain, key), rtol=0, atol=1e-10), key
-
-    s, n = base.state, base.scene.n_particles
-    width = contact_width(base.neighbors.idx.shape[1])
-    sel, _, sub, over = contact_sublist(s.positions, base.neighbors.idx,
-                                        integrate.CONTACT_MARGIN, width)
-    assert not bool(over)
-    springs = springs_to_sublist(s.history, sel)
+    chunk_equals_the_plain_sublists(base, monkeypatch, "use_pairs", {"PAIR_MIN_N": 0})
+    s, n, sub, springs = margin_sublist(base)
     capacity = integrate.pair_capacity(n)
     paired, split, count = integrate.split_pairs(sub, springs, capacity)
     # Real contacts on both sides of the pairs, and room for them all.
