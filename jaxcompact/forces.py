@@ -123,13 +123,10 @@ def _law_slots(gap, normal, v_rel, history, params: ContactParams, *, friction: 
 
 
 def _apply_law(gap, normal, v_rel, history, params: ContactParams, *, friction: bool,
-               adhesion: bool, damping: bool, gap_rate=None, clamp: bool = False,
-               resolved: bool = False, implicit: bool = False, kappa=1.0):
+               **options):
     """The contact law on (slot, N) contacts, summed into per-particle force and torque."""
-    force, turn, f_n, history, energy = _law_slots(
-        gap, normal, v_rel, history, params, friction=friction, adhesion=adhesion,
-        damping=damping, gap_rate=gap_rate, clamp=clamp, resolved=resolved,
-        implicit=implicit, kappa=kappa)
+    force, turn, f_n, history, energy = _law_slots(gap, normal, v_rel, history, params,
+                                                   friction=friction, **options)
     torque = None if turn is None else 0.5 * _per_particle(turn)
     return _per_particle(force), torque, f_n, history, jnp.sum(energy)
 
@@ -314,12 +311,11 @@ def _pair_law(gap, normal, v_rel, gap_rate, history, law, physics: Physics,
     """The law on contacts from :func:`_pair_contacts`: summed per row, or per slot;
     ``store`` as :func:`~jaxcompact.contact.contact_law`'s."""
     law_fn = _law_slots if per_slot else _apply_law
-    options = {} if store is None else {"store": store}
     force, torque, _, history, energy = law_fn(
         gap, normal, v_rel, history, law, friction=physics.friction,
         adhesion=physics.adhesion, damping=physics.damping, gap_rate=gap_rate,
         clamp=physics.clamp, resolved=physics.resolved, implicit=physics.implicit_damping,
-        kappa=2.0, **options)  # two unit masses
+        kappa=2.0, store=store)  # two unit masses
     return force, torque, history, energy
 
 
