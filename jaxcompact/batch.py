@@ -76,6 +76,7 @@ class Member:
         self.reallocations = compaction.reallocations
         self.refreshes = compaction.sublist_refreshes
         self.fallbacks = compaction.sublist_fallbacks
+        self.paired = compaction.sublist_paired
         self.target = 0
         self.needs_wide = False  # it outran the batch's skin, which was widened for it
         # Its energy test was met while e still moved: the compiled loop no longer stops
@@ -389,6 +390,7 @@ class Batch:
         compaction.reallocations = member.reallocations
         compaction.sublist_refreshes = member.refreshes
         compaction.sublist_fallbacks = member.fallbacks
+        compaction.sublist_paired = member.paired
         compaction.skin_widenings = member.widenings
         wall_time = time.perf_counter() - member.started
         result = compaction.result(member.samples, reason, failure, wall_time)
@@ -516,11 +518,13 @@ class Batch:
                 self.states, self.neighbors, self.params, jnp.asarray(n_steps))
             rebuilds = np.asarray(info.rebuilds)
             refreshes, fallbacks = np.asarray(info.refreshes), np.asarray(info.fallbacks)
+            paired = np.asarray(info.paired)
             for i in active:
                 if self.members[i] is not None:
                     self.members[i].rebuilds += int(rebuilds[i])
                     self.members[i].refreshes += int(refreshes[i])
                     self.members[i].fallbacks += int(fallbacks[i])
+                    self.members[i].paired += int(paired[i])
             too_fast = np.asarray(info.too_fast)
             if np.any(too_fast):
                 self._widen_skin(too_fast)

@@ -167,6 +167,7 @@ class ChunkInfo(NamedTuple):
     too_fast: jnp.ndarray  # one step would move a particle more than skin/2 from a fresh list
     refreshes: jnp.ndarray  # contact sub-lists built (0 when the chunk steps on the full list)
     fallbacks: jnp.ndarray  # sub-list periods stepped on the full list instead (see below)
+    paired: jnp.ndarray  # sub-list periods stepped on the paired sub-list
 
 
 #: XLA:CPU's preferred vector width for the step loops, in bits.  On this project's AVX-512
@@ -486,7 +487,7 @@ def advance_program(physics: Physics, skin: float, margin: float = CONTACT_MARGI
             sub-list."""
 
             def period(carry):
-                s, refreshes, fallbacks = carry
+                s, refreshes, fallbacks, paired = carry
                 keep, place = within_margin(s.positions, nbrs.idx, margin)
                 reference = s.positions
                 widest = jnp.max(place[-1]) + 1
@@ -541,35 +542,37 @@ def advance_program(physics: Physics, skin: float, margin: float = CONTACT_MARGI
                             & (pair_count(nbrs.idx, keep) <= pairs))
                     choice = jnp.where(fits, len(branches) - 1, choice)
                     full = full & ~fits
+                    paired = paired + fits.astype(jnp.int32)
                 s = lax.switch(choice, branches, s)
-                return s, refreshes + 1, fallbacks + full.astype(jnp.int32)
+                return s, refreshes + 1, fallbacks + full.astype(jnp.int32), paired
 
             zero = jnp.asarray(0, jnp.int32)
-            return lax.while_loop(lambda c: inner_cond(c[0]), period, (s, zero, zero))
+            return lax.while_loop(lambda c: inner_cond(c[0]), period, (s, zero, zero, zero))
 
         def outer_cond(carry):
-            s, _, overflow, _, idle, _, _ = carry
+            s, _, overflow, _, idle, _, _, _ = carry
             return running(s) & ~overflow & (idle < 2)
 
         def outer_body(carry):
-            s, nbrs, _, rebuilds, idle, refreshes, fallbacks = carry
+            s, nbrs, _, rebuilds, idle, refreshes, fallbacks, paired = carry
             before = s.step
             if use_sublist:
-                s, fresh, fell = on_sublists(s, nbrs)
+                s, fresh, fell, on_pairs = on_sublists(s, nbrs)
                 refreshes, fallbacks = refreshes + fresh, fallbacks + fell
+                paired = paired + on_pairs
             else:
                 s = on_full_list(s, nbrs)
             # No step right after a rebuild means a single drift exceeds skin/2.
             idle = jnp.where(s.step == before, idle + 1, 0)
             s, nbrs, overflow = rebuild(s, nbrs, skin)
-            return s, nbrs, overflow, rebuilds + 1, idle, refreshes, fallbacks
+            return s, nbrs, overflow, rebuilds + 1, idle, refreshes, fallbacks, paired
 
         zero = jnp.asarray(0, jnp.int32)
-        init = (state, neighbors, jnp.asarray(False), zero, zero, zero, zero)
-        state, neighbors, overflow, rebuilds, idle, refreshes, fallbacks = lax.while_loop(
-            outer_cond, outer_body, init)
+        init = (state, neighbors, jnp.asarray(False), zero, zero, zero, zero, zero)
+        state, neighbors, overflow, rebuilds, idle, refreshes, fallbacks, paired = (
+            lax.while_loop(outer_cond, outer_body, init))
         return state, neighbors, ChunkInfo(overflow, rebuilds, idle >= 2, refreshes,
-                                           fallbacks)
+                                           fallbacks, paired)
 
     return advance
 
@@ -580,6 +583,7 @@ class BatchInfo(NamedTuple):
     too_fast: jnp.ndarray  # (B,) a fresh list could not take a single step
     refreshes: jnp.ndarray  # (B,) contact sub-lists built (0: the vmapped program has none)
     fallbacks: jnp.ndarray  # (B,) sub-list periods stepped on the full list instead
+    paired: jnp.ndarray  # (B,) sub-list periods stepped on the paired sub-list
 
 
 def _where(mask, new, old):
@@ -686,7 +690,7 @@ def make_batched_advance(physics: Physics, skin: float, batch: int):
             ~overflow & ~jnp.any(too_fast), closing, skip, (states, neighbors))
         none = jnp.zeros_like(rebuilds)
         return states, neighbors, BatchInfo(overflow | late, rebuilds + closed, too_fast,
-                                            none, none)
+                                            none, none, none)
 
     return compile_loop(advance)
 
@@ -708,7 +712,8 @@ def _width_one(physics: Physics, skin: float):
         return stack(state), stack(nbrs), BatchInfo(info.overflow, info.rebuilds[None],
                                                     info.too_fast[None],
                                                     info.refreshes[None],
-                                                    info.fallbacks[None])
+                                                    info.fallbacks[None],
+                                                    info.paired[None])
 
     return compile_loop(advance)
 

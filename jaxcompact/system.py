@@ -397,6 +397,7 @@ class System:
         self.rebuilds = 0
         self.sublist_refreshes = 0
         self.sublist_fallbacks = 0
+        self.sublist_paired = 0
         self.skin_widenings = 0  # set by the batch that ran it
         self.stop_params = None  # the params with the scene's stop_ratio, once held
 
@@ -471,6 +472,7 @@ class System:
             self.rebuilds += int(info.rebuilds)
             self.sublist_refreshes += int(info.refreshes)
             self.sublist_fallbacks += int(info.fallbacks)
+            self.sublist_paired += int(info.paired)
             if bool(info.too_fast):
                 self._widen_skin()
                 continue
@@ -562,6 +564,7 @@ class System:
             # a run whose crowded rows keep overflowing the sub-list is slower; say so
             "contact_sublist_refreshes": self.sublist_refreshes,
             "contact_sublist_fallbacks": self.sublist_fallbacks,
+            "contact_sublist_paired": self.sublist_paired,
             "final_skin": self.skin,
             # the skin returns to the scene's once a violent phase has passed: say it happened
             "skin_widenings": self.skin_widenings,

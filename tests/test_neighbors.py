@@ -329,12 +329,12 @@ def test_cell_sorted_build_reports_overflow_of_its_capacities():
 def chunk_equals_the_plain_sublists(base, monkeypatch, switch: str, patches: dict):
     """1500 steps of ``base`` with the variant on (the integrate settings ``patches``) and
     off (make_advance's ``switch`` False) end within rounding of each other, with every
-    sub-list period served by a sub-list."""
+    sub-list period served by a sub-list.  Returns both chunks' ChunkInfo, variant first."""
     import jaxcompact.integrate as integrate
 
     steps = jnp.asarray(1500)
-    plain = make_advance.__wrapped__(base.physics, base.skin, **{switch: False})(
-        base.state, base.neighbors, base.params, steps)[0]
+    plain, _, plain_info = make_advance.__wrapped__(base.physics, base.skin, **{switch: False})(
+        base.state, base.neighbors, base.params, steps)
     for name, value in patches.items():
         monkeypatch.setattr(integrate, name, value)
     state, _, info = make_advance.__wrapped__(base.physics, base.skin)(
@@ -343,6 +343,7 @@ def chunk_equals_the_plain_sublists(base, monkeypatch, switch: str, patches: dic
     assert int(state.step) == int(plain.step)
     for key in ("positions", "spins", "history", "walls"):
         assert np.allclose(getattr(state, key), getattr(plain, key), rtol=0, atol=1e-10), key
+    return info, plain_info
 
 
 def margin_sublist(base):
@@ -367,8 +368,10 @@ def test_tiered_sublist_steps_equal_the_plain_sublists(monkeypatch):
 
     base = squeezed_gas(skin=0.3, capacity_multiplier=3.0)
     base.advance_steps(1000)
-    chunk_equals_the_plain_sublists(base, monkeypatch, "use_tiers",
-                                    {"TIER_WIDTH": 2, "TIER_ROWS": 1.0, "TIER_MIN_N": 0})
+    info, _ = chunk_equals_the_plain_sublists(base, monkeypatch, "use_tiers",
+                                              {"TIER_WIDTH": 2, "TIER_ROWS": 1.0,
+                                               "TIER_MIN_N": 0})
+    assert int(info.paired) == 0  # where the tiers serve, the pairs are not compiled
     s, n, sub, springs = margin_sublist(base)
     count = jnp.sum(sub < n, axis=1)
     tiers, split = integrate.split_tiers(sub, springs, count, 2, n)
@@ -393,7 +396,10 @@ def test_paired_sublist_steps_equal_the_plain_sublists(monkeypatch):
 
     base = squeezed_gas(skin=0.3, capacity_multiplier=3.0)
     base.advance_steps(1000)
-    chunk_equals_the_plain_sublists(base, monkeypatch, "use_pairs", {"PAIR_MIN_N": 0})
+    info, plain_info = chunk_equals_the_plain_sublists(base, monkeypatch, "use_pairs",
+                                                       {"PAIR_MIN_N": 0})
+    # The chunk counts its paired periods: here every one, and none with the pairs off.
+    assert int(info.paired) == int(info.refreshes) and int(plain_info.paired) == 0
     s, n, sub, springs = margin_sublist(base)
     capacity = integrate.pair_capacity(n)
     paired, split, count = integrate.split_pairs(sub, springs, capacity)

@@ -81,6 +81,7 @@ def test_batched_runs_equal_single_runs(runs):
         assert single[seed].scalars["contact_sublist_refreshes"] > 0
         assert result.scalars["contact_sublist_refreshes"] == 0
         assert result.scalars["contact_sublist_fallbacks"] == 0
+        assert result.scalars["contact_sublist_paired"] == 0
 
 
 def test_refill_order_and_width_do_not_change_results(runs):
@@ -125,7 +126,8 @@ def test_a_run_in_a_batch_of_one_is_the_run_alone_whatever_ran_before(runs):
         assert np.array_equal(result.final["positions"], alone.final["positions"])
         assert result.scalars["void_ratio"] == alone.scalars["void_ratio"]
         assert result.scalars["steps"] == alone.scalars["steps"]
-        for key in ("contact_sublist_refreshes", "contact_sublist_fallbacks"):
+        for key in ("contact_sublist_refreshes", "contact_sublist_fallbacks",
+                    "contact_sublist_paired"):
             assert result.scalars[key] == alone.scalars[key]
 
 
