@@ -282,28 +282,43 @@ def split_pairs(sub, springs, capacity: int):
     """The symmetric sub-list ``sub`` (N, W) and its springs (3, W, N) as a
     :class:`~jaxcompact.forces.PairedList` of ``capacity`` pairs, the pairs' springs
     (3, 1, P), and the number of pairs (the list is complete when it is at most
-    ``capacity``)."""
+    ``capacity``).
+
+    Built once a period, so its cost counts where periods are short (about 29 steps at
+    N = 17 657).  XLA:CPU's cumulative sum over all N * W slots and ``jnp.nonzero`` on
+    them took 5.3 of the 6.9-7.4 ms of the first build there, and its (N, W, W) search for
+    each mirrored slot's pair 2.5 ms; this one ranks the slots row by row and places each
+    pair with one scatter, and takes 1.7 ms (the same lists to the bit;
+    docs/performance.md, "The paired sub-list")."""
     n, w = sub.shape
-    rows = jnp.arange(n, dtype=sub.dtype)[:, None]
-    valid = sub < n
-    owned = valid & (rows < sub)  # (N, W): the pair's first particle is this row
-    rank = jnp.cumsum(owned.reshape(-1), dtype=jnp.int32) - 1
-    count = rank[-1] + 1
-    flat = jnp.nonzero(owned.reshape(-1), size=capacity, fill_value=n * w)[0]
-    real = flat < n * w
-    first = jnp.where(real, flat // w, n).astype(sub.dtype)
-    slot = jnp.minimum(flat % w, w - 1)
-    second = jnp.where(real, sub[jnp.minimum(first, n - 1), slot], n).astype(sub.dtype)
+    cols = sub.T  # (W, N): the PairedList's layout
+    valid = cols < n
+    owned = valid & (jnp.arange(n, dtype=sub.dtype)[None] < cols)  # the row is the first
+    within, total = [], jnp.zeros(n, jnp.int32)
+    for k in range(w):  # each row's owned slots up to slot k: W adds, not a scan
+        total = total + owned[k].astype(jnp.int32)
+        within.append(total)
+    ends = jnp.cumsum(total, dtype=jnp.int32)  # (N,): each row's pairs end here
+    count = ends[-1]
+    rank = jnp.where(owned, (ends - total)[None] + jnp.stack(within) - 1, capacity)
+    # Each pair's slot * N + row, from the one owned slot that ranks it.
+    code = jnp.full(capacity, w * n, jnp.int32).at[rank.reshape(-1)].set(
+        jnp.arange(w * n, dtype=jnp.int32), mode="drop")
+    pair = jnp.arange(capacity, dtype=jnp.int32)
+    real = pair < count
+    slot, row = jnp.minimum(code // n, w - 1), code % n
+    first = jnp.where(real, row, n).astype(sub.dtype)
+    second = jnp.where(real, cols[slot, row], n).astype(sub.dtype)
     # A mirrored slot's pair sits in its partner's row, at the slot that row gave it.
-    other = jnp.where(valid, sub, 0)
-    back = jnp.argmax(sub[other] == rows[:, :, None], axis=-1)  # (N, W)
-    rank = rank.reshape(n, w)
-    source = jnp.where(owned, rank, jnp.where(valid, rank[other, back], capacity))
+    partner, back = jnp.minimum(second, n - 1), jnp.zeros(capacity, jnp.int32)
+    for k in range(1, w):
+        back = jnp.where(cols[k][partner] == first, k, back)
+    source = rank.at[back, second].set(pair, mode="drop")  # padding (second = N) dropped
     source = jnp.where(source < capacity, source, capacity)
-    paired = PairedList(first, second, source.T.astype(jnp.int32), (valid & ~owned).T)
+    paired = PairedList(first, second, source, valid & ~owned)
     if springs is None:
         return paired, None, count
-    picked = springs[:, slot, jnp.minimum(first, n - 1)]  # (3, P)
+    picked = springs[:, slot, row]  # (3, P)
     return paired, jnp.where(real[None], picked, 0.0)[:, None, :].astype(springs.dtype), count
 
 
