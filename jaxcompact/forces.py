@@ -8,6 +8,7 @@ handful of neighbour slots.  Per-particle results are returned as (N, 3) like th
 from __future__ import annotations
 
 import functools
+import math
 from typing import NamedTuple
 
 import jax
@@ -234,41 +235,62 @@ def mirror(values, paired: PairedList, negate: bool):
     return jnp.where(paired.mirrored, -picked, picked) if negate else picked
 
 
+#: The paired list's pairs in two segments: the first, room for this many pairs per
+#: particle, always runs the law; the rest only in a period whose pairs overflow it.  The
+#: law costs the same for a padding pair as for a real one, and the N = 500 grid's states
+#: and the reference size's soft point hold 2.3-2.9 pairs per particle: a step with room
+#: for 2.5 took 0.82-0.85 of one with room for 3.5 (docs/performance.md, "The paired
+#: sub-list").
+PAIR_SEGMENT = 2.5
+
+
 def _paired_rows(positions, velocities, spins, predicted, paired: PairedList, history, law,
                  physics: Physics):
     """:func:`_pair_rows` on a :class:`PairedList`: the law once per pair, its results
     mirrored onto every slot of the sub-list and summed in its order, as the plain
     sub-list sums them; ``history`` (3, 1, P) are the pairs' springs."""
-    n = positions.shape[0]
-    always = paired.first[0] <= n
+    n, size = positions.shape[0], paired.first.shape[0]
+    split = min(size, max(1, math.ceil(PAIR_SEGMENT * n)))
 
     def nothing(operands, fn):
         return jax.tree_util.tree_map(jnp.zeros_like, jax.eval_shape(fn, operands))
 
-    def stored(values):
-        return jax.lax.cond(always, lambda v: v, lambda v: nothing(v, lambda u: u), values)
+    def segment(first, second, history):
+        always = first[0] <= n  # true, but XLA cannot tell
 
-    def contacts(_):
-        at = jnp.minimum(paired.first, n - 1)  # padding pairs add zeros
-        # Gathered component-first (the law's layout): rows of (N, 3) gathered and
-        # transposed cost more than the law's own gathers of partner data.
-        own = tuple(None if x is None else x.T[:, at].T
-                    for x in (positions, velocities, spins, predicted))
-        return _pair_contacts(positions, velocities, spins, predicted, own,
-                              paired.second[:, None], physics, store=stored)
+        def stored(values):
+            return jax.lax.cond(always, lambda v: v, lambda v: nothing(v, lambda u: u),
+                                values)
 
-    def law_once(operands):
-        return _pair_law(*operands, law, physics, per_slot=True, store=stored)
+        def contacts(_):
+            at = jnp.minimum(first, n - 1)  # padding pairs add zeros
+            # Gathered component-first (the law's layout): rows of (N, 3) gathered and
+            # transposed cost more than the law's own gathers of partner data.
+            own = tuple(None if x is None else x.T[:, at].T
+                        for x in (positions, velocities, spins, predicted))
+            return _pair_contacts(positions, velocities, spins, predicted, own,
+                                  second[:, None], physics, store=stored)
 
-    # Each stage in a branch of its own (``stored``: the contacts' gap and normal, the
-    # spring before its shrink), so that its results are stored once.  Fused into their
-    # consumers, XLA evaluated the law again for every slot of the gathers below (1.6-1.8x
-    # the plain sub-list's step at N = 500), and the geometry and the spring again in
-    # each of their consumers (0.79 of the plain step with room for 3 pairs per particle,
-    # against 0.48 staged; docs/performance.md).  The branches always run.
-    operands = jax.lax.cond(always, contacts, lambda o: nothing(o, contacts), None)
-    force, turn, history, energy = jax.lax.cond(
-        always, law_once, lambda o: nothing(o, law_once), (*operands, history))
+        def law_once(operands):
+            return _pair_law(*operands, law, physics, per_slot=True, store=stored)
+
+        # Each stage in a branch of its own (``stored``: the contacts' gap and normal, the
+        # spring before its shrink), so that its results are stored once.  Fused into
+        # their consumers, XLA evaluated the law again for every slot of the gathers below
+        # (1.6-1.8x the plain sub-list's step at N = 500), and the geometry and the spring
+        # again in each of their consumers (0.79 of the plain step with room for 3 pairs
+        # per particle, against 0.48 staged; docs/performance.md).
+        operands = jax.lax.cond(always, contacts, lambda o: nothing(o, contacts), None)
+        return jax.lax.cond(always, law_once, lambda o: nothing(o, law_once),
+                            (*operands, history))
+
+    parts = [segment(paired.first[:split], paired.second[:split], history[..., :split])]
+    if split < size:  # the rest: padding only, unless the pairs overflow the first
+        rest = (paired.first[split:], paired.second[split:], history[..., split:])
+        parts.append(jax.lax.cond(paired.first[split] < n, lambda r: segment(*r),
+                                  lambda r: nothing(r, lambda u: segment(*u)), rest))
+    force, turn, history, energy = jax.tree_util.tree_map(
+        lambda *xs: jnp.concatenate(xs, axis=-1), *parts)
     force = _per_particle(tuple(mirror(c, paired, True) for c in force))
     torque = None
     if turn is not None:  # a mirrored contact turns its particle the same way

@@ -261,9 +261,10 @@ def join_tiers(springs, listed, n: int):
 #: 1.5 % whether it holds a pair or not (docs/performance.md, "The paired sub-list").  A
 #: period with more pairs steps on the plain sub-lists.
 PAIR_CAPACITY = 3.5
-#: The paired sub-list from this N on (as the wider sub-lists), and below the tiers' N: at
-#: N = 17 657 its step took 0.76-0.82 of the tiers', but a period there lasts about 29
-#: steps and building the pairs costs about three, and two whole runs showed no gain.
+#: The paired sub-list from this N on (as the wider sub-lists).  From the tiers' N on, a
+#: period whose pairs do not fit steps on the tiers: at N = 17 657 a period lasts about 29
+#: steps, and once the pairs' build cost 1.7 ms instead of 6.9 (about a third of a step)
+#: whole runs there stepped in 0.61-0.84 of the tiers' time.
 PAIR_MIN_N = 500
 
 
@@ -458,11 +459,11 @@ def advance_program(physics: Physics, skin: float, margin: float = CONTACT_MARGI
     its first slots' chain plus its further slots' chain, so equal to the plain sub-list's
     to rounding.
 
-    Below the tiers' N, from :data:`PAIR_MIN_N` on (``use_pairs``), a period whose pairs
-    within the margin fit :func:`pair_capacity` steps on the paired sub-list
-    (:class:`~jaxcompact.forces.PairedList`): the law once per pair instead of once per
-    slot of each of its two rows, every slot's value its pair's, summed in the plain
-    sub-list's order, so equal to it to rounding.
+    From :data:`PAIR_MIN_N` on (``use_pairs``), a period whose pairs within the margin fit
+    :func:`pair_capacity` steps on the paired sub-list
+    (:class:`~jaxcompact.forces.PairedList`), before the tiers and the wider sub-lists:
+    the law once per pair instead of once per slot of each of its two rows, every slot's
+    value its pair's, summed in the plain sub-list's order, so equal to it to rounding.
     """
     half_skin = 0.5 * skin
     fixed_width = width
@@ -483,8 +484,7 @@ def advance_program(physics: Physics, skin: float, margin: float = CONTACT_MARGI
             spares = tuple(sorted(w for w in wider if width < w < neighbors.idx.shape[1]))
 
         pairs = None
-        if (use_pairs and fixed_width is None and use_sublist and not tiered
-                and n >= PAIR_MIN_N):
+        if use_pairs and fixed_width is None and use_sublist and n >= PAIR_MIN_N:
             pairs = pair_capacity(n)
             pair_slots = max((width, *spares))  # the widest sub-list: its slots cost little
 

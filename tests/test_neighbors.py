@@ -371,7 +371,7 @@ def test_tiered_sublist_steps_equal_the_plain_sublists(monkeypatch):
     info, _ = chunk_equals_the_plain_sublists(base, monkeypatch, "use_tiers",
                                               {"TIER_WIDTH": 2, "TIER_ROWS": 1.0,
                                                "TIER_MIN_N": 0})
-    assert int(info.paired) == 0  # where the tiers serve, the pairs are not compiled
+    assert int(info.paired) == 0  # this gas is below PAIR_MIN_N: the tiers serve
     s, n, sub, springs = margin_sublist(base)
     count = jnp.sum(sub < n, axis=1)
     tiers, split = integrate.split_tiers(sub, springs, count, 2, n)
@@ -391,15 +391,13 @@ def test_paired_sublist_steps_equal_the_plain_sublists(monkeypatch):
     """Every sub-list period on the paired sub-list (each pair evaluated once) against the
     plain sub-list: the same terms summed in the same order, so the same chunk to
     rounding (the law's products may be rounded apart from the sums); and one force
-    evaluation on the pairs, mirrored into every slot, equals the plain sub-list's."""
+    evaluation on the pairs, mirrored into every slot, equals the plain sub-list's, with
+    the pairs in one segment of the law or in two."""
+    import jaxcompact.forces as forces
     import jaxcompact.integrate as integrate
 
     base = squeezed_gas(skin=0.3, capacity_multiplier=3.0)
     base.advance_steps(1000)
-    info, plain_info = chunk_equals_the_plain_sublists(base, monkeypatch, "use_pairs",
-                                                       {"PAIR_MIN_N": 0})
-    # The chunk counts its paired periods: here every one, and none with the pairs off.
-    assert int(info.paired) == int(info.refreshes) and int(plain_info.paired) == 0
     s, n, sub, springs = margin_sublist(base)
     capacity = integrate.pair_capacity(n)
     paired, split, count = integrate.split_pairs(sub, springs, capacity)
@@ -409,11 +407,29 @@ def test_paired_sublist_steps_equal_the_plain_sublists(monkeypatch):
     assert np.array_equal(np.asarray(integrate.join_pairs(split, paired)),
                           np.asarray(springs))
     one = compute_forces(s._replace(history=springs), sub, base.params, base.physics)
-    two = compute_forces(s._replace(history=split), paired, base.params, base.physics)
-    # The law is compiled in one piece here (its branch) and op by op for the plain list.
-    assert np.allclose(two.forces, one.forces, rtol=0, atol=1e-13)
-    assert np.allclose(two.torques, one.torques, rtol=0, atol=1e-13)
-    assert np.allclose(integrate.join_pairs(two.history, paired), one.history,
-                       rtol=0, atol=1e-15)
-    assert np.isclose(float(two.elastic), float(one.elastic), rtol=1e-13)
-
+    # The pairs fill the law's first segment, then overflow it into the second.
+    for segment in (forces.PAIR_SEGMENT, 0.5 * int(count) / n):
+        monkeypatch.setattr(forces, "PAIR_SEGMENT", segment)
+        two = compute_forces(s._replace(history=split), paired, base.params, base.physics)
+        # The law is compiled in one piece here (its branch) and op by op for the plain
+        # list.
+        assert np.allclose(two.forces, one.forces, rtol=0, atol=1e-13)
+        assert np.allclose(two.torques, one.torques, rtol=0, atol=1e-13)
+        assert np.allclose(integrate.join_pairs(two.history, paired), one.history,
+                           rtol=0, atol=1e-15)
+        assert np.isclose(float(two.elastic), float(one.elastic), rtol=1e-13)
+    # A chunk with the pairs overflowing the first segment, against the plain sub-lists.
+    info, plain_info = chunk_equals_the_plain_sublists(base, monkeypatch, "use_pairs",
+                                                       {"PAIR_MIN_N": 0})
+    # The chunk counts its paired periods: here every one, and none with the pairs off.
+    assert int(info.paired) == int(info.refreshes) and int(plain_info.paired) == 0
+    # Where the tiers are compiled too (from TIER_MIN_N on), the pairs serve before them.
+    monkeypatch.setattr(forces, "PAIR_SEGMENT", 2.5)
+    info, _ = chunk_equals_the_plain_sublists(base, monkeypatch, "use_pairs",
+                                              {"TIER_MIN_N": 0, "TIER_WIDTH": 2,
+                                               "TIER_ROWS": 1.0})
+    assert int(info.paired) == int(info.refreshes)
+    # And a period whose pairs overflow the room steps on the tiers instead.
+    info, _ = chunk_equals_the_plain_sublists(base, monkeypatch, "use_pairs",
+                                              {"PAIR_CAPACITY": 0.5})
+    assert int(info.paired) == 0
