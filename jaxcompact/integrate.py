@@ -257,9 +257,10 @@ def join_tiers(springs, listed, n: int):
 
 #: The paired sub-list (forces.PairedList): room for this many pairs per particle.  Within
 #: the 0.05 d margin the N = 500 grid's states measured hold 2.4-2.9 pairs per particle,
-#: 3.3 at its most cohesive point (sigma_c = 400), and each pair of room costs a step about
-#: 1.5 % whether it holds a pair or not (docs/performance.md, "The paired sub-list").  A
-#: period with more pairs steps on the plain sub-lists.
+#: 3.3 at its most cohesive point (sigma_c = 400).  The room past the law's first segment
+#: (forces.PAIR_SEGMENT, 2.5) costs a step 3-6 % when it holds no pair (17-22 % before the
+#: segments; docs/performance.md, "The paired sub-list").  A period with more pairs steps
+#: on the plain sub-lists (the tiers from their N on).
 PAIR_CAPACITY = 3.5
 #: The paired sub-list from this N on (as the wider sub-lists).  From the tiers' N on, a
 #: period whose pairs do not fit steps on the tiers: at N = 17 657 a period lasts about 29
