@@ -326,24 +326,30 @@ def test_cell_sorted_build_reports_overflow_of_its_capacities():
     assert not bool(nbrs.update(x).did_buffer_overflow)
 
 
-def chunk_equals_the_plain_sublists(base, monkeypatch, switch: str, patches: dict):
+def chunk_equals_the_plain_sublists(base, monkeypatch, switch: str, patches: dict,
+                                    plain=None):
     """1500 steps of ``base`` with the variant on (the integrate settings ``patches``) and
-    off (make_advance's ``switch`` False) end within rounding of each other, with every
-    sub-list period served by a sub-list.  Returns both chunks' ChunkInfo, variant first."""
+    off (make_advance's ``switch`` False; or ``plain``, such a chunk's (state, info) from
+    an earlier call) end within rounding of each other, with every sub-list period served
+    by a sub-list.  Returns the variant's ChunkInfo and the plain chunk's (state, info)."""
     import jaxcompact.integrate as integrate
 
     steps = jnp.asarray(1500)
-    plain, _, plain_info = make_advance.__wrapped__(base.physics, base.skin, **{switch: False})(
-        base.state, base.neighbors, base.params, steps)
+    if plain is None:
+        state, _, info = make_advance.__wrapped__(base.physics, base.skin,
+                                                  **{switch: False})(
+            base.state, base.neighbors, base.params, steps)
+        plain = state, info
     for name, value in patches.items():
         monkeypatch.setattr(integrate, name, value)
     state, _, info = make_advance.__wrapped__(base.physics, base.skin)(
         base.state, base.neighbors, base.params, steps)
     assert int(info.refreshes) > 20 and int(info.fallbacks) == 0
-    assert int(state.step) == int(plain.step)
+    assert int(state.step) == int(plain[0].step)
     for key in ("positions", "spins", "history", "walls"):
-        assert np.allclose(getattr(state, key), getattr(plain, key), rtol=0, atol=1e-10), key
-    return info, plain_info
+        assert np.allclose(getattr(state, key), getattr(plain[0], key), rtol=0,
+                           atol=1e-10), key
+    return info, plain
 
 
 def margin_sublist(base):
@@ -419,17 +425,18 @@ def test_paired_sublist_steps_equal_the_plain_sublists(monkeypatch):
                            rtol=0, atol=1e-15)
         assert np.isclose(float(two.elastic), float(one.elastic), rtol=1e-13)
     # A chunk with the pairs overflowing the first segment, against the plain sub-lists.
-    info, plain_info = chunk_equals_the_plain_sublists(base, monkeypatch, "use_pairs",
-                                                       {"PAIR_MIN_N": 0})
+    info, plain = chunk_equals_the_plain_sublists(base, monkeypatch, "use_pairs",
+                                                  {"PAIR_MIN_N": 0})
     # The chunk counts its paired periods: here every one, and none with the pairs off.
-    assert int(info.paired) == int(info.refreshes) and int(plain_info.paired) == 0
-    # Where the tiers are compiled too (from TIER_MIN_N on), the pairs serve before them.
+    assert int(info.paired) == int(info.refreshes) and int(plain[1].paired) == 0
+    # Where the tiers are compiled too (from TIER_MIN_N on), the pairs serve before them;
+    # each chunk is held to the same plain one (the tiers equal it to rounding, above).
     monkeypatch.setattr(forces, "PAIR_SEGMENT", 2.5)
     info, _ = chunk_equals_the_plain_sublists(base, monkeypatch, "use_pairs",
                                               {"TIER_MIN_N": 0, "TIER_WIDTH": 2,
-                                               "TIER_ROWS": 1.0})
+                                               "TIER_ROWS": 1.0}, plain)
     assert int(info.paired) == int(info.refreshes)
     # And a period whose pairs overflow the room steps on the tiers instead.
     info, _ = chunk_equals_the_plain_sublists(base, monkeypatch, "use_pairs",
-                                              {"PAIR_CAPACITY": 0.5})
+                                              {"PAIR_CAPACITY": 0.5}, plain)
     assert int(info.paired) == 0
