@@ -264,8 +264,9 @@ def join_tiers(springs, listed, n: int):
 PAIR_CAPACITY = 3.5
 #: The paired sub-list from this N on (as the wider sub-lists).  From the tiers' N on, a
 #: period whose pairs do not fit steps on the tiers: at N = 17 657 a period lasts about 29
-#: steps, and once the pairs' build cost 1.7 ms instead of 6.9 (about a third of a step)
-#: whole runs there stepped in 0.61-0.84 of the tiers' time.
+#: steps, and once the pairs' build cost 1.7 ms instead of 6.9 (about half a step) whole
+#: runs there stepped in 0.65-0.72 of the tiers' time a step (0.61-0.84 before the law's
+#: segments).
 PAIR_MIN_N = 500
 
 
